@@ -1,0 +1,348 @@
+"""The closed loop: the one module that knows all the parts.
+
+Continuous-time states (advanced by the solver): plant, controller, reference model,
+error observer, compensator, and the weights ``M``, ``N``. Discrete state (changed
+only at the sample instants ``t_k = k Ts``): the ring buffer and the held input
+``eta_k`` of the network.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from ._buffer import RingBuffer, buffer_length
+from ._command import Command
+from ._compensator import Compensator, augmented_error_matrix
+from ._design import DesignModel, LinearController, ReferenceModel, reference_model
+from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
+from ._network import AdaptiveElement
+from ._observer import ErrorObserver, ObserverVariant
+from ._plant import AbstractPlant
+
+
+class LoopState(eqx.Module):
+    """The continuous part of the augmented state."""
+
+    plant: Array
+    controller: Array
+    reference: Array
+    E_hat: Array
+    compensator: Array
+    M: Array
+    N: Array
+
+
+class Signals(NamedTuple):
+    """Every signal of the loop at one instant (not states: functions of them)."""
+
+    yc: Array
+    y: Array
+    y_ref: Array
+    u_ec: Array
+    u_nn: Array
+    u_dc: Array
+    u: Array
+    z: Array  # (20): [y_l - y; x_cl - xc]
+    z_obs: Array  # what the observer measures: z, or [z; x_dc] with the compensator
+    E: Array  # (18) (or E_a of (26)): the true error, for reporting only
+
+
+class ClosedLoop(eqx.Module):
+    """The adaptive output-feedback loop of Fig. 1, assembled from its parts.
+
+    Build it with :func:`assemble` (or from a scenario with ``build``); the fields are
+    the parts and the design results (``P``, the observer gain, ``L``).
+    """
+
+    plant: AbstractPlant
+    model: DesignModel
+    controller: LinearController
+    reference: ReferenceModel
+    command: Command
+    observer: ErrorObserver
+    network: AdaptiveElement
+    compensator: Compensator | None
+    Q: Array
+    P: Array
+    plant_x0: Array
+    M0: Array
+    N0: Array
+    input_disturbance: Array
+    sample_period: float = eqx.field(static=True)
+    delay_steps: int = eqx.field(static=True)
+    window: int = eqx.field(static=True)
+    network_enabled: bool = eqx.field(static=True)
+
+    # -- sizes -------------------------------------------------------------------
+    @property
+    def n_eta(self) -> int:
+        """Length of (15): ``1 + (n1 - r) + n1``."""
+        return 1 + (self.window - self.model.relative_degree) + self.window
+
+    # -- the sample update -------------------------------------------------------
+    def initial_buffer(self) -> RingBuffer:
+        length = buffer_length(self.window, self.model.relative_degree, self.delay_steps)
+        return RingBuffer.zeros(length, 2, self.plant_x0.dtype)
+
+    def initial_state(self) -> LoopState:
+        dt = self.plant_x0.dtype
+        nc, nl = self.controller.order, self.reference.Abar.shape[0]
+        ndc = 0 if self.compensator is None else self.compensator.order
+        return LoopState(
+            plant=self.plant_x0,
+            controller=jnp.zeros(nc, dt),
+            reference=jnp.zeros(nl, dt),
+            E_hat=jnp.zeros(self.observer.A.shape[0], dt),
+            compensator=jnp.zeros(ndc, dt),
+            M=self.M0.astype(dt),
+            N=self.N0.astype(dt),
+        )
+
+    def sample(
+        self, buffer: RingBuffer, y_k: Array, u_before: Array
+    ) -> tuple[RingBuffer, Array]:
+        """At ``t_k``: store ``(u(t_k^-), y(t_k))`` and assemble ``eta_k`` of (15).
+
+        ``eta = [1, u(t), u(t-d), ..., u(t-(n1-r-1)d), y(t), ..., y(t-(n1-1)d)]``; the
+        current-input entry is ``u(t_k^-)``, which breaks the algebraic loop of
+        Assumption 2. ``eta_k`` is then held over ``[t_k, t_k+1)``.
+        """
+        buffer = buffer.push(jnp.stack([u_before, y_k]))
+        r, n1, D = self.model.relative_degree, self.window, self.delay_steps
+        eta = jnp.concatenate(
+            [
+                jnp.ones(1, y_k.dtype),
+                buffer.taps(0, n1 - r, D),
+                buffer.taps(1, n1, D),
+            ]
+        )
+        return buffer, eta
+
+    # -- the continuous part -----------------------------------------------------
+    def signals(self, t: Array, x: LoopState, eta: Array) -> Signals:
+        """All signals at time ``t`` for state ``x`` and held network input ``eta``."""
+        yc = self.command(t)
+        y = self.plant.output(x.plant)
+        y_ref = self.reference.output(x.reference)
+        e = yc - y
+        u_ec = self.controller.output(x.controller, e)
+        nc = self.controller.order
+        z = jnp.concatenate([jnp.reshape(y_ref - y, (1,)), x.reference[-nc:] - x.controller])
+        if self.network_enabled:
+            u_nn = self.network.output(x.M, x.N, eta)
+        else:
+            u_nn = jnp.zeros_like(y)
+        if self.compensator is None:
+            u_dc = jnp.zeros_like(y)
+            z_obs = z
+        else:
+            u_dc = self.compensator.output(x.compensator, z)
+            z_obs = jnp.concatenate([z, x.compensator])
+        # (12) and (23): u_dc enters in the same channel as u_NN (see _compensator.py)
+        u = u_ec - u_nn - u_dc + self.input_disturbance
+        xi, z0 = self.plant.split(x.plant)
+        q = self.model.F0.shape[0]
+        E = x.reference - jnp.concatenate([xi, z0[:q], x.controller])  # (18)
+        if self.compensator is not None:
+            E = jnp.concatenate([E, x.compensator])
+        return Signals(yc, y, y_ref, u_ec, u_nn, u_dc, u, z, z_obs, E)
+
+    def vector_field(self, t: Array, x: LoopState, eta: Array) -> LoopState:
+        """Right-hand side of the continuous part, ``eta`` held."""
+        s = self.signals(t, x, eta)
+        if self.network_enabled:
+            M_dot, N_dot = self.network.weight_rates(
+                x.M, x.N, eta, x.E_hat, self.P @ self.observer.bbar
+            )
+        else:
+            M_dot, N_dot = jnp.zeros_like(x.M), jnp.zeros_like(x.N)
+        if self.compensator is None:
+            dc_dot = x.compensator
+        else:
+            dc_dot = self.compensator.vector_field(x.compensator, s.z)
+        return LoopState(
+            plant=self.plant.vector_field(x.plant, s.u),
+            controller=self.controller.vector_field(x.controller, s.yc - s.y),
+            reference=self.reference.vector_field(x.reference, s.yc),
+            E_hat=self.observer.vector_field(x.E_hat, s.z_obs, s.u_nn),
+            compensator=dc_dot,
+            M=M_dot,
+            N=N_dot,
+        )
+
+    def modelling_errors(self, x: LoopState, u: Array) -> tuple[Array, Array]:
+        """``Delta1`` (11) and ``Delta2`` (9), from the plant and the design model."""
+        xi, z0 = self.plant.split(x.plant)
+        q = self.model.F0.shape[0]
+        z1 = z0[:q]
+        delta1 = self.model.delta1(self.plant.h(z0, xi, u), z1, xi, u)
+        delta2 = self.model.delta2(self.plant.internal(z0, xi)[:q], z1, xi[0])
+        return delta1, delta2
+
+    def design_checks(self) -> list[tuple[Array, str]]:
+        """``(ok, message)`` for each design condition the method needs.
+
+        One place for these conditions: :func:`assemble` applies them with
+        ``eqx.error_if`` and the scenario loader evaluates them eagerly.
+        """
+        checks = [
+            (
+                is_hurwitz(self.reference.Abar),
+                "controller: Abar of (4) is not Hurwitz; the controller does not "
+                "stabilise the design model",
+            ),
+            (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
+            (
+                is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
+                "observer: A - K C is not Hurwitz; the observer gain K is not stabilising",
+            ),
+        ]
+        if self.compensator is not None:
+            checks.append(
+                (is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz")
+            )
+        return checks
+
+
+def assemble(
+    *,
+    plant: AbstractPlant,
+    model: DesignModel,
+    controller: LinearController,
+    command: Command,
+    network: AdaptiveElement,
+    M0: Array,
+    N0: Array,
+    sample_period: float,
+    delay_steps: int,
+    window: int,
+    network_enabled: bool = True,
+    observer_variant: ObserverVariant = "printed",
+    observer_speed: Array | float = 3.0,
+    observer_K: Array | None = None,
+    Q: Array | None = None,
+    compensator: Compensator | None = None,
+    plant_x0: Array | None = None,
+    input_disturbance: Array | float = 0.0,
+    checks: bool = True,
+) -> ClosedLoop:
+    """Assemble the loop: reference model (4), observer (21), ``P`` of (22), and (26).
+
+    Traceable (runs under ``jit``/``vmap``/``grad``): every design step is JAX.
+
+    Parameters
+    ----------
+    plant
+        The true plant (1).
+    model
+        The design model (2); its relative degree must equal the plant's.
+    controller
+        The linear controller (3).
+    command
+        ``yc(t)``.
+    network
+        The adaptive element (16), (22).
+    M0, N0
+        Initial weights, shapes ``(n2 + 1,)`` and ``(n_eta, n2)``.
+    sample_period
+        ``Ts``.
+    delay_steps
+        ``d / Ts``, a positive integer.
+    window
+        ``n1`` of (15), at least the plant's order.
+    network_enabled
+        ``False`` gives the nominal (linear) loop, ``u_NN = 0``.
+    observer_variant
+        ``"printed"`` (21) or ``"known_input"``.
+    observer_speed
+        Observer poles are ``speed x`` the poles of the error dynamics.
+    observer_K
+        Explicit observer gain; overrides ``observer_speed``.
+    Q
+        The Lyapunov equation's right-hand side for ``P``; identity by default.
+    compensator
+        The Section 4 compensator, or ``None``.
+    plant_x0
+        Initial plant state; zero by default.
+    input_disturbance
+        A constant added to the plant input.
+    checks
+        Attach :meth:`ClosedLoop.design_checks` as ``eqx.error_if`` runtime checks.
+    """
+    if plant.relative_degree != model.relative_degree:
+        raise ValueError(
+            f"`model` has relative degree {model.relative_degree} but `plant` has "
+            f"{plant.relative_degree}; the method needs them equal."
+        )
+    if model.order > plant.order:
+        raise ValueError(
+            f"`model` order m={model.order} exceeds `plant` order n={plant.order}."
+        )
+    if int(delay_steps) < 1:
+        raise ValueError(f"`delay_steps` must be a positive integer, got {delay_steps}.")
+    if window < plant.order:
+        raise ValueError(
+            f"`window` n1={window} is smaller than the plant order n={plant.order}; "
+            "(15) needs n1 >= n."
+        )
+    if window <= model.relative_degree:
+        raise ValueError(f"`window` n1={window} must exceed the relative degree r.")
+    ref = reference_model(model, controller)
+    A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
+    if compensator is not None:
+        A = augmented_error_matrix(ref.Abar, ref.bbar, ref.Cbar, compensator)
+        nd = compensator.order
+        C = jnp.block(
+            [[ref.Cbar, jnp.zeros((ref.Cbar.shape[0], nd))], [jnp.zeros((nd, ref.Abar.shape[0])), jnp.eye(nd)]]
+        )
+        bbar = jnp.concatenate([ref.bbar, jnp.zeros(nd)])
+    ne = A.shape[0]
+    if observer_K is None:
+        K = observer_gain_scaled_poles(A, C, observer_speed)
+    else:
+        K = jnp.asarray(observer_K, A.dtype)
+        if K.shape != (ne, C.shape[0]):
+            raise ValueError(f"observer `K` must have shape {(ne, C.shape[0])}, got {K.shape}.")
+    Q = jnp.eye(ne, dtype=A.dtype) if Q is None else jnp.asarray(Q, A.dtype)
+    if Q.shape != (ne, ne):
+        raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
+    n_eta = 1 + (window - model.relative_degree) + window
+    M0, N0 = jnp.asarray(M0), jnp.asarray(N0)
+    if N0.shape != (n_eta, network.hidden):
+        raise ValueError(f"network `N0` must have shape {(n_eta, network.hidden)}, got {N0.shape}.")
+    if M0.shape != (network.hidden + 1,):
+        raise ValueError(f"network `M0` must have shape {(network.hidden + 1,)}, got {M0.shape}.")
+    x0 = jnp.zeros(plant.order) if plant_x0 is None else jnp.asarray(plant_x0, dtype=float)
+    if x0.shape != (plant.order,):
+        raise ValueError(f"`plant_x0` must have shape {(plant.order,)}, got {x0.shape}.")
+    loop = ClosedLoop(
+        plant=plant,
+        model=model,
+        controller=controller,
+        reference=ref,
+        command=command,
+        observer=ErrorObserver(A=A, C=C, K=K, bbar=bbar, variant=observer_variant),
+        network=network,
+        compensator=compensator,
+        Q=Q,
+        P=solve_lyapunov(A, Q),
+        plant_x0=x0,
+        M0=M0,
+        N0=N0,
+        input_disturbance=jnp.asarray(input_disturbance, dtype=float),
+        sample_period=float(sample_period),
+        delay_steps=int(delay_steps),
+        window=int(window),
+        network_enabled=bool(network_enabled),
+    )
+    if not checks:
+        return loop
+    # runtime value checks (they also fire under jit); see ClosedLoop.design_checks
+    P = loop.P
+    for ok, message in loop.design_checks():
+        P = eqx.error_if(P, jnp.logical_not(ok), message)
+    return eqx.tree_at(lambda lp: lp.P, loop, P)

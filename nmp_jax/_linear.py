@@ -1,0 +1,150 @@
+"""State-space helpers, all in JAX so that design steps stay on the gradient path.
+
+Small dense systems only (a few tens of states): Lyapunov and Sylvester equations are
+solved through their Kronecker form, the Riccati equations by Newton-Kleinman. No
+eigendecomposition of a non-symmetric matrix is used, so everything runs on GPU and is
+differentiable.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike
+
+
+def transfer_function_to_ss(
+    num: ArrayLike, den: ArrayLike
+) -> tuple[Array, Array, Array, Array]:
+    """Controllable canonical realisation of a proper SISO transfer function.
+
+    Parameters
+    ----------
+    num, den
+        Polynomial coefficients, highest power first (``[-1, -1]``, ``[1, 2.6]`` is
+        ``-(s + 1) / (s + 2.6)``). ``len(num) <= len(den)``.
+
+    Returns
+    -------
+    A, b, c, d
+        ``x' = A x + b e``, ``out = c^T x + d e``; ``b`` and ``c`` are vectors.
+    """
+    num = jnp.atleast_1d(jnp.asarray(num, dtype=float))
+    den = jnp.atleast_1d(jnp.asarray(den, dtype=float))
+    if num.ndim != 1 or den.ndim != 1:
+        raise ValueError("`num` and `den` must be 1-D coefficient sequences.")
+    if num.shape[0] > den.shape[0]:
+        raise ValueError(
+            f"transfer function is improper: len(num)={num.shape[0]} > "
+            f"len(den)={den.shape[0]}."
+        )
+    n = den.shape[0] - 1
+    lead = den[0]
+    den = den / lead
+    num = jnp.concatenate([jnp.zeros(n + 1 - num.shape[0]), num]) / lead
+    d = num[0]
+    # strictly proper remainder: num - d den, coefficients of s^{n-1} .. s^0
+    rem = (num - d * den)[1:]
+    if n == 0:
+        return jnp.zeros((0, 0)), jnp.zeros(0), jnp.zeros(0), d
+    A = jnp.zeros((n, n)).at[:-1, 1:].set(jnp.eye(n - 1)).at[-1, :].set(-den[1:][::-1])
+    b = jnp.zeros(n).at[-1].set(1.0)
+    c = rem[::-1]
+    return A, b, c, d
+
+
+def solve_lyapunov(A: Array, Q: Array) -> Array:
+    """Solve ``A^T P + P A = -Q`` (continuous Lyapunov equation) for ``P``.
+
+    Kronecker form, ``(I kron A^T + A^T kron I) vec(P) = -vec(Q)``; the result is
+    symmetrised. Non-finite if ``A`` has eigenvalue pairs with ``l_i + l_j = 0``.
+    """
+    n = A.shape[0]
+    eye = jnp.eye(n, dtype=A.dtype)
+    lhs = jnp.kron(eye, A.T) + jnp.kron(A.T, eye)
+    # vec is column-major: vec(A^T P) = (I kron A^T) vec(P), vec(P A) = (A^T kron I) vec(P)
+    p = jnp.linalg.solve(lhs, -Q.T.reshape(-1))
+    P = p.reshape(n, n).T
+    return 0.5 * (P + P.T)
+
+
+def solve_sylvester(A: Array, B: Array, C: Array) -> Array:
+    """Solve ``A X + X B = C`` for ``X`` (Kronecker form)."""
+    n, m = A.shape[0], B.shape[0]
+    lhs = jnp.kron(jnp.eye(m, dtype=A.dtype), A) + jnp.kron(B.T, jnp.eye(n, dtype=A.dtype))
+    x = jnp.linalg.solve(lhs, C.T.reshape(-1))
+    return x.reshape(m, n).T
+
+
+def is_hurwitz(A: Array) -> Array:
+    """``True`` iff every eigenvalue of ``A`` has negative real part.
+
+    Lyapunov's test (``A^T P + P A = -I`` has a positive definite solution), which needs
+    only a linear solve and a symmetric eigenvalue problem, so it traces on any backend.
+    """
+    P = solve_lyapunov(A, jnp.eye(A.shape[0], dtype=A.dtype))
+    ok = jnp.all(jnp.isfinite(P))
+    P = jnp.where(ok, P, jnp.eye(A.shape[0], dtype=A.dtype) * -1.0)
+    return ok & (jnp.min(jnp.linalg.eigvalsh(P)) > 0)
+
+
+def is_positive_definite(Q: Array) -> Array:
+    """``True`` iff the symmetric matrix ``Q`` is positive definite."""
+    sym = jnp.allclose(Q, Q.T, rtol=1e-10, atol=1e-12)
+    return sym & (jnp.min(jnp.linalg.eigvalsh(0.5 * (Q + Q.T))) > 0)
+
+
+def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
+    """Observer gain ``K`` with ``eig(A - K C) = speed * eig(A)``.
+
+    The paper: "the error observer is built so that its poles are 3 times faster than
+    those of the error dynamics". With several outputs pole placement is not unique.
+    We use the Luenberger-Sylvester form: for any ``G``, ``T A - F T = G C`` with
+    ``F = speed A`` gives ``K = T^{-1} G`` and ``A - K C = T^{-1} F T``. ``T`` is linear
+    in ``G``; we take the ``G`` whose ``T`` is closest to the identity (least squares),
+    so the observer keeps the eigenvectors of ``A`` as nearly as it can. That choice is
+    unique, well conditioned (on the paper's example its gains are within 1.6x of
+    ``scipy.signal.place_poles``'s robust ones), and smooth in ``A``, ``C``, ``speed``.
+    Needs ``speed * l_i != l_j`` for all eigenvalues ``l`` of ``A``.
+    """
+    n, p = A.shape[0], C.shape[0]
+    F = jnp.asarray(speed, dtype=A.dtype) * A
+    eye_n = jnp.eye(n, dtype=A.dtype)
+    # column-major vec: vec(T A - F T) = (A^T kron I - I kron F) vec(T), vec(G C) = (C^T kron I) vec(G)
+    sylvester = jnp.kron(A.T, eye_n) - jnp.kron(eye_n, F)
+    T_of_G = jnp.linalg.solve(sylvester, jnp.kron(C.T, eye_n))  # vec(T) = T_of_G vec(G)
+    target = eye_n.T.reshape(-1)
+    g = jnp.linalg.solve(T_of_G.T @ T_of_G, T_of_G.T @ target)
+    G = g.reshape(p, n).T
+    T = (T_of_G @ g).reshape(n, n).T
+    return jnp.linalg.solve(T, G)
+
+
+def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = 40) -> Array:
+    """LQR gain ``K`` (``u = -K x``) for ``x' = A x + B u``, cost ``x'Qx + u'Ru``.
+
+    Newton-Kleinman iteration on the algebraic Riccati equation, from ``K0 = 0``; this
+    needs ``A`` Hurwitz (true wherever we call it: the error dynamics ``Abar``).
+    Each iteration is one Lyapunov solve; convergence is quadratic.
+    """
+    Rinv = jnp.linalg.inv(R)
+
+    def newton(_, K):
+        X = solve_lyapunov(A - B @ K, Q + K.T @ R @ K)
+        return Rinv @ B.T @ X
+
+    K0 = jnp.zeros((B.shape[1], A.shape[0]), dtype=A.dtype)
+    # a fixed trip count, so reverse-mode differentiation goes through it
+    return jax.lax.fori_loop(0, iterations, newton, K0)
+
+
+def kalman_gain(A: Array, C: Array, W: Array, V: Array, *, iterations: int = 40) -> Array:
+    """Steady-state Kalman filter gain ``L`` (``A - L C`` stable); dual of :func:`lqr`."""
+    return lqr(A.T, C.T, W, V, iterations=iterations).T
+
+
+def eigenvalues(A: ArrayLike) -> np.ndarray:
+    """Eigenvalues of a concrete matrix, sorted; for messages and reports only."""
+    ev = np.linalg.eigvals(np.asarray(A, dtype=float))
+    return ev[np.lexsort((ev.imag, ev.real))]

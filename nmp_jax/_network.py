@@ -1,0 +1,90 @@
+"""Single-hidden-layer network (15)-(16) and its adaptive laws (22)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, PRNGKeyArray
+
+from ._fields import numeric
+
+
+class AdaptiveElement(eqx.Module):
+    """The adaptive element: ``u_NN = M^T sigma(N^T eta)`` (16), adapted by (22).
+
+    ``sigma(v) = [b_w; s(v_1); ...; s(v_n2)]`` with ``s(x) = 1 / (1 + exp(-a x))``.
+    The weights ``M`` ``(n2 + 1,)`` and ``N`` ``(n_eta, n2)`` are states of the loop,
+    not fields: this module holds the fixed design numbers only.
+
+    Parameters
+    ----------
+    hidden
+        ``n2``, the number of hidden units.
+    bias
+        ``b_w``, the bias unit of ``sigma``.
+    slope
+        ``a``, the sigmoid's slope.
+    F, G
+        Adaptation gains (positive scalars).
+    k
+        sigma-modification gain (non-negative).
+    """
+
+    hidden: int = eqx.field(static=True)
+    bias: Array = numeric(1.0)
+    slope: Array = numeric(1.0)
+    F: Array = numeric(10.0)
+    G: Array = numeric(10.0)
+    k: Array = numeric(0.1)
+
+    def _squash(self, v: Array) -> tuple[Array, Array]:
+        s = jax.nn.sigmoid(self.slope * v)
+        return s, self.slope * s * (1.0 - s)
+
+    def sigma(self, N: Array, eta: Array) -> Array:
+        """``sigma(N^T eta)``, shape ``(n2 + 1,)``."""
+        s, _ = self._squash(N.T @ eta)
+        return jnp.concatenate([jnp.reshape(self.bias, (1,)), s])
+
+    def output(self, M: Array, N: Array, eta: Array) -> Array:
+        """``u_NN`` of (16)."""
+        return M @ self.sigma(N, eta)
+
+    def weight_rates(
+        self, M: Array, N: Array, eta: Array, E_hat: Array, Pb: Array
+    ) -> tuple[Array, Array]:
+        """Adaptive laws (22), with ``Pb = P bbar``::
+
+            M' = -F [ (sigma - sigma' N^T eta) E_hat^T P bbar + k M ]
+            N' = -G [ eta E_hat^T P bbar M^T sigma' + k N ]
+
+        ``sigma'`` is the Jacobian of ``sigma`` (zero first row: the bias unit).
+        """
+        v = N.T @ eta
+        s, ds = self._squash(v)
+        sigma = jnp.concatenate([jnp.reshape(self.bias, (1,)), s])
+        r = E_hat @ Pb
+        sigma_prime_v = jnp.concatenate([jnp.zeros(1, v.dtype), ds * v])
+        M_dot = -self.F * ((sigma - sigma_prime_v) * r + self.k * M)
+        M_sigma_prime = M[1:] * ds  # M^T sigma', shape (n2,)
+        N_dot = -self.G * (r * jnp.outer(eta, M_sigma_prime) + self.k * N)
+        return M_dot, N_dot
+
+
+def initial_weights(
+    hidden: int,
+    n_eta: int,
+    scale: ArrayLike,
+    *,
+    key: PRNGKeyArray,
+    dtype=float,
+) -> tuple[Array, Array]:
+    """Initial weights: ``N0 ~ scale * U(-1, 1)``, ``M0 = 0`` **[choice]**.
+
+    ``M0 = 0`` makes ``u_NN(0) = 0``, so the adaptive loop starts as the linear one.
+    """
+    N0 = jnp.asarray(scale, dtype) * jax.random.uniform(
+        key, (n_eta, hidden), dtype=dtype, minval=-1.0, maxval=1.0
+    )
+    return jnp.zeros(hidden + 1, dtype), N0

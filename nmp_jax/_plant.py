@@ -1,0 +1,155 @@
+"""Plants in normal form (1), and the paper's example plant (27)."""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+from ._fields import numeric
+
+
+class AbstractPlant(eqx.Module):
+    """A SISO plant in normal form (1).
+
+    State layout ``x = [xi_1 .. xi_r, z0_1 .. z0_{n-r}]``::
+
+        z0' = f(z0, xi),  xi_1' = xi_2, ..., xi_r' = h(z0, xi, u),  y = xi_1
+
+    Subclasses give :meth:`internal` (``f``) and :meth:`h`; the chain of integrators
+    and the output are fixed by the normal form. The first ``m - r`` entries of ``z0``
+    are the modelled internal states ``z1`` of Assumption 1, the rest are ``z2``.
+    """
+
+    relative_degree: eqx.AbstractVar[int]
+    order: eqx.AbstractVar[int]
+
+    @abc.abstractmethod
+    def internal(self, z0: Array, xi: Array) -> Array:
+        """``f(z0, xi)``: the internal (zero) dynamics, shape ``(n - r,)``."""
+
+    @abc.abstractmethod
+    def h(self, z0: Array, xi: Array, u: Array) -> Array:
+        """``h(z0, xi, u)``: the last integrator's right-hand side, a scalar."""
+
+    def split(self, x: Array) -> tuple[Array, Array]:
+        """``x -> (xi, z0)``."""
+        return x[: self.relative_degree], x[self.relative_degree :]
+
+    def vector_field(self, x: Array, u: Array) -> Array:
+        """Right-hand side of (1)."""
+        xi, z0 = self.split(x)
+        xi_dot = jnp.concatenate([xi[1:], jnp.reshape(self.h(z0, xi, u), (1,))])
+        return jnp.concatenate([xi_dot, self.internal(z0, xi)])
+
+    def output(self, x: Array) -> Array:
+        """``y = xi_1``."""
+        return x[0]
+
+
+class CDC2002Plant(AbstractPlant):
+    """The example plant (27) of Hovakimyan, Yang and Calise (CDC 2002)::
+
+        xi' = xi_xi xi + xi_z1 z1 + xi_z2 z2 + xi_u u
+        z1' = z1_z1 z1 + z1_z1z2sq z1 z2^2 + z1_xi xi^xi_power_z1
+        z2' = z2_z2 z2 + z2_z1 z1 + z2_xi xi^xi_power_z2
+        y   = xi
+
+    Field names read "row_term": ``z1_xi`` is the coefficient of ``xi`` in ``z1'``.
+    Defaults are the paper's numbers; the powers of ``xi`` default to 1 (the stray
+    digits in the extracted text are read as figure tick labels, PAPER.md section 4).
+    """
+
+    xi_xi: Array = numeric(-2.0)
+    xi_z1: Array = numeric(-0.9)
+    xi_z2: Array = numeric(-0.5)
+    xi_u: Array = numeric(1.0)
+    z1_z1: Array = numeric(0.9)
+    z1_z1z2sq: Array = numeric(0.1)
+    z1_xi: Array = numeric(1.7)
+    z2_z2: Array = numeric(-3.0)
+    z2_z1: Array = numeric(1.0)
+    z2_xi: Array = numeric(1.0)
+    xi_power_z1: int = eqx.field(default=1, static=True)
+    xi_power_z2: int = eqx.field(default=1, static=True)
+    relative_degree: int = eqx.field(default=1, static=True, init=False)
+    order: int = eqx.field(default=3, static=True, init=False)
+
+    def internal(self, z0: Array, xi: Array) -> Array:
+        z1, z2 = z0[0], z0[1]
+        x = xi[0]
+        z1_dot = (
+            self.z1_z1 * z1
+            + self.z1_z1z2sq * z1 * z2**2
+            + self.z1_xi * x**self.xi_power_z1
+        )
+        z2_dot = self.z2_z2 * z2 + self.z2_z1 * z1 + self.z2_xi * x**self.xi_power_z2
+        return jnp.stack([z1_dot, z2_dot])
+
+    def h(self, z0: Array, xi: Array, u: Array) -> Array:
+        return (
+            self.xi_xi * xi[0] + self.xi_z1 * z0[0] + self.xi_z2 * z0[1] + self.xi_u * u
+        )
+
+
+class LinearNormalFormPlant(AbstractPlant):
+    """A linear plant in normal form, the same parameters as a design model (2)::
+
+        z' = F0 z + g0 xi_1,   xi_r' = h0^T z + a^T xi + b u
+
+    With the design model's own numbers this plant *is* the design model, so the error
+    ``E`` of (18) stays zero: a check of the whole loop. Extra stable modes can be
+    appended with ``F_extra`` (unmodelled ``z2``, driven by ``xi_1`` through
+    ``g_extra`` and fed back into ``h`` through ``h_extra``).
+    """
+
+    F0: Array
+    g0: Array
+    h0: Array
+    a: Array
+    b: ArrayLike
+    F_extra: Array
+    g_extra: Array
+    h_extra: Array
+    relative_degree: int = eqx.field(static=True)
+    order: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        F0: ArrayLike,
+        g0: ArrayLike,
+        h0: ArrayLike,
+        a: ArrayLike,
+        b: ArrayLike,
+        *,
+        F_extra: ArrayLike | None = None,
+        g_extra: ArrayLike | None = None,
+        h_extra: ArrayLike | None = None,
+    ):
+        self.F0 = jnp.atleast_2d(jnp.asarray(F0, dtype=float))
+        self.g0 = jnp.atleast_1d(jnp.asarray(g0, dtype=float))
+        self.h0 = jnp.atleast_1d(jnp.asarray(h0, dtype=float))
+        self.a = jnp.atleast_1d(jnp.asarray(a, dtype=float))
+        self.b = jnp.asarray(b, dtype=float)
+        ne = 0 if F_extra is None else jnp.atleast_2d(jnp.asarray(F_extra)).shape[0]
+        self.F_extra = (
+            jnp.zeros((0, 0)) if F_extra is None else jnp.atleast_2d(jnp.asarray(F_extra, dtype=float))
+        )
+        self.g_extra = jnp.zeros(ne) if g_extra is None else jnp.atleast_1d(jnp.asarray(g_extra, dtype=float))
+        self.h_extra = jnp.zeros(ne) if h_extra is None else jnp.atleast_1d(jnp.asarray(h_extra, dtype=float))
+        self.relative_degree = int(self.a.shape[0])
+        self.order = int(self.a.shape[0] + self.F0.shape[0] + ne)
+
+    def internal(self, z0: Array, xi: Array) -> Array:
+        m = self.F0.shape[0]
+        z1, z2 = z0[:m], z0[m:]
+        return jnp.concatenate(
+            [self.F0 @ z1 + self.g0 * xi[0], self.F_extra @ z2 + self.g_extra * xi[0]]
+        )
+
+    def h(self, z0: Array, xi: Array, u: Array) -> Array:
+        m = self.F0.shape[0]
+        z1, z2 = z0[:m], z0[m:]
+        return self.h0 @ z1 + self.h_extra @ z2 + self.a @ xi + self.b * u

@@ -1,0 +1,618 @@
+"""Scenarios: every [choice] of the paper in one pytree, read from and written to TOML.
+
+A :class:`Scenario` holds the *configuration* (numbers as given); :func:`build` turns it
+into a :class:`~nmp_jax.ClosedLoop` (designs the observer, ``P``, the compensator).
+``build`` is traceable, so a batch of scenarios that differ in numeric leaves can be
+built and simulated under one ``vmap``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from ._closed_loop import ClosedLoop, assemble
+from ._command import COMMAND_KINDS, Command
+from ._compensator import Compensator, design_compensator
+from ._design import DesignModel, LinearController, reference_model
+from ._fields import numeric
+from ._linear import eigenvalues
+from ._network import AdaptiveElement, initial_weights
+from ._observer import OBSERVER_VARIANTS
+from ._plant import AbstractPlant, CDC2002Plant
+from ._simulate import Result, SimulationConfig, simulate
+from ._solvers import SOLVERS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the message names the offending key."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(f"{key}: {message}")
+
+
+def _int_array(x):
+    return jnp.asarray(x, dtype=jnp.int32) if isinstance(x, int) else x
+
+
+class NetworkConfig(eqx.Module):
+    """``[network]``: the adaptive element (15), (16), (22) and its initial weights."""
+
+    enabled: bool = eqx.field(default=True, static=True)
+    hidden: int = eqx.field(default=10, static=True)
+    delay: float = eqx.field(default=0.2, static=True)
+    window: int = eqx.field(default=3, static=True)
+    bias: Array = numeric(1.0)
+    slope: Array = numeric(1.0)
+    F: Array = numeric(10.0)
+    G: Array = numeric(10.0)
+    k: Array = numeric(0.1)
+    init_seed: Array = eqx.field(default=0, converter=_int_array)
+    init_scale: Array = numeric(0.5)
+    N0: Array | None = None
+    M0: Array | None = None
+
+
+class ObserverConfig(eqx.Module):
+    """``[observer]``: the error observer (21)."""
+
+    variant: str = eqx.field(default="printed", static=True)
+    speed: Array = numeric(3.0)
+    K: Array | None = None
+
+
+class CompensatorConfig(eqx.Module):
+    """``[compensator]``: the Section 4 compensator (23)-(26)."""
+
+    enabled: bool = eqx.field(default=True, static=True)
+    lqr_R: Array = numeric(1.0)
+    ltr_q: Array = numeric(10.0)
+    lqr_Q: Array | None = None
+    A: Array | None = None
+    B: Array | None = None
+    c: Array | None = None
+    d: Array | None = None
+
+
+def _paper_model() -> DesignModel:
+    # (28): xi_l' = -2 xi_l - z_l + u, z_l' = z_l + 2 xi_l
+    return DesignModel(F0=[[1.0]], g0=[2.0], h0=[-1.0], a=[-2.0], b=1.0)
+
+
+def _paper_controller() -> LinearController:
+    # (30): u_ec / (yc - y) = -(s + 1) / (s + 2.6)
+    return LinearController.from_transfer_function([-1.0, -1.0], [1.0, 2.6])
+
+
+class Scenario(eqx.Module):
+    """A whole experiment. Defaults reproduce Section 5 of the paper.
+
+    Parameters
+    ----------
+    plant
+        The true plant; any :class:`~nmp_jax.AbstractPlant`.
+    model
+        The design model (2).
+    controller
+        The linear controller (3).
+    command
+        ``yc(t)``.
+    network, observer, compensator
+        Sections of the same names.
+    Q
+        Right-hand side of the Lyapunov equation for ``P`` (``None``: identity).
+    simulation
+        Horizon and solver.
+    sample_period
+        ``Ts``, the period of the sampler that feeds the network.
+    plant_x0
+        Initial plant state (``None``: zero).
+    """
+
+    plant: AbstractPlant = eqx.field(default_factory=CDC2002Plant)
+    model: DesignModel = eqx.field(default_factory=_paper_model)
+    controller: LinearController = eqx.field(default_factory=_paper_controller)
+    command: Command = eqx.field(default_factory=Command)
+    network: NetworkConfig = eqx.field(default_factory=NetworkConfig)
+    observer: ObserverConfig = eqx.field(default_factory=ObserverConfig)
+    compensator: CompensatorConfig = eqx.field(default_factory=CompensatorConfig)
+    Q: Array | None = None
+    simulation: SimulationConfig = eqx.field(default_factory=SimulationConfig)
+    sample_period: float = eqx.field(default=0.01, static=True)
+    plant_x0: Array | None = None
+
+    @property
+    def delay_steps(self) -> int:
+        """``d / Ts``; raises if ``d`` is not a whole multiple of ``Ts``."""
+        D = round(self.network.delay / self.sample_period)
+        if D < 1 or abs(D * self.sample_period - self.network.delay) > 1e-9 * max(
+            1.0, self.network.delay
+        ):
+            raise ScenarioError(
+                "network.delay",
+                f"delay d={self.network.delay} must be a positive integer multiple of "
+                f"the sample period Ts={self.sample_period}",
+            )
+        return D
+
+
+def _compensator(scenario: Scenario) -> Compensator | None:
+    cfg = scenario.compensator
+    if not cfg.enabled:
+        return None
+    explicit = [cfg.A, cfg.B, cfg.c, cfg.d]
+    if all(m is not None for m in explicit):
+        return Compensator(
+            A_dc=jnp.asarray(cfg.A, float),
+            B_dc=jnp.asarray(cfg.B, float),
+            c_dc=jnp.asarray(cfg.c, float),
+            d_dc=jnp.asarray(cfg.d, float),
+        )
+    ref = reference_model(scenario.model, scenario.controller)
+    n = ref.Abar.shape[0]
+    lqr_Q = jnp.eye(n) if cfg.lqr_Q is None else jnp.asarray(cfg.lqr_Q, float)
+    return design_compensator(
+        ref.Abar, ref.bbar, ref.Cbar, lqr_Q=lqr_Q, lqr_R=cfg.lqr_R, ltr_q=cfg.ltr_q
+    )
+
+
+def build(scenario: Scenario, *, network_enabled: bool | None = None, checks: bool = True) -> ClosedLoop:
+    """Design and assemble the loop that ``scenario`` describes. Traceable.
+
+    Parameters
+    ----------
+    scenario
+        The scenario.
+    network_enabled
+        Override ``scenario.network.enabled`` (``False``: the nominal loop).
+    checks
+        Attach the design checks (``eqx.error_if``); :func:`validate` turns them off
+        to evaluate them itself with messages naming the keys.
+    """
+    net = scenario.network
+    D = scenario.delay_steps
+    r = scenario.model.relative_degree
+    n_eta = 1 + (net.window - r) + net.window
+    if net.N0 is None or net.M0 is None:
+        M0, N0 = initial_weights(
+            net.hidden, n_eta, net.init_scale, key=jax.random.PRNGKey(net.init_seed)
+        )
+    if net.M0 is not None:
+        M0 = jnp.asarray(net.M0, float)
+    if net.N0 is not None:
+        N0 = jnp.asarray(net.N0, float)
+    return assemble(
+        plant=scenario.plant,
+        model=scenario.model,
+        controller=scenario.controller,
+        command=scenario.command,
+        network=AdaptiveElement(
+            hidden=net.hidden, bias=net.bias, slope=net.slope, F=net.F, G=net.G, k=net.k
+        ),
+        M0=M0,
+        N0=N0,
+        sample_period=scenario.sample_period,
+        delay_steps=D,
+        window=net.window,
+        network_enabled=net.enabled if network_enabled is None else network_enabled,
+        observer_variant=scenario.observer.variant,
+        observer_speed=scenario.observer.speed,
+        observer_K=scenario.observer.K,
+        Q=scenario.Q,
+        compensator=_compensator(scenario),
+        plant_x0=scenario.plant_x0,
+        checks=checks,
+    )
+
+
+@eqx.filter_jit
+def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
+    """``simulate(build(scenario), scenario.simulation)``, as one jit-compiled function."""
+    return simulate(build(scenario, network_enabled=network_enabled), scenario.simulation)
+
+
+# --------------------------------------------------------------------------------------
+# TOML
+# --------------------------------------------------------------------------------------
+
+_FLOAT, _INT, _BOOL, _STR, _MATRIX, _VECTOR = "float", "int", "bool", "str", "matrix", "vector"
+_PLANT_COEFFS = (
+    "xi_xi", "xi_z1", "xi_z2", "xi_u", "z1_z1", "z1_z1z2sq", "z1_xi", "z2_z2", "z2_z1", "z2_xi",
+)  # fmt: skip
+
+# section -> key -> type
+SCHEMA: dict[str, dict[str, str]] = {
+    "simulation": {
+        "t1": _FLOAT, "sample_period": _FLOAT, "substeps": _INT, "solver": _STR,
+        "adaptive": _BOOL, "rtol": _FLOAT, "atol": _FLOAT, "max_steps": _INT,
+        "divergence_bound": _FLOAT, "save_every": _INT,
+    },
+    "command": {"kind": _STR, "amplitude": _FLOAT, "period": _FLOAT},
+    "plant": {
+        **{c: _FLOAT for c in _PLANT_COEFFS},
+        "xi_power_z1": _INT, "xi_power_z2": _INT, "initial_state": _VECTOR,
+    },
+    "model": {"F0": _MATRIX, "g0": _VECTOR, "h0": _VECTOR, "a": _VECTOR, "b": _FLOAT},
+    "controller": {
+        "num": _VECTOR, "den": _VECTOR, "Ac": _MATRIX, "bc": _VECTOR, "cc": _VECTOR, "dc": _FLOAT,
+    },
+    "network": {
+        "enabled": _BOOL, "hidden": _INT, "delay": _FLOAT, "window": _INT, "bias": _FLOAT,
+        "slope": _FLOAT, "F": _FLOAT, "G": _FLOAT, "k": _FLOAT, "init_seed": _INT,
+        "init_scale": _FLOAT, "N0": _MATRIX, "M0": _VECTOR,
+    },
+    "observer": {"variant": _STR, "speed": _FLOAT, "K": _MATRIX},
+    "lyapunov": {"Q": _MATRIX},
+    "compensator": {
+        "enabled": _BOOL, "lqr_R": _FLOAT, "ltr_q": _FLOAT, "lqr_Q": _MATRIX,
+        "A": _MATRIX, "B": _MATRIX, "c": _VECTOR, "d": _VECTOR,
+    },
+}  # fmt: skip
+
+
+def _typed(key: str, kind: str, v: Any) -> Any:
+    """Check one value's type (and finiteness); return it as a Python/NumPy value."""
+    if kind == _BOOL:
+        if not isinstance(v, bool):
+            raise ScenarioError(key, f"must be true or false, got {v!r}")
+        return v
+    if kind == _STR:
+        if not isinstance(v, str):
+            raise ScenarioError(key, f"must be a string, got {v!r}")
+        return v
+    if kind == _INT:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ScenarioError(key, f"must be an integer, got {v!r}")
+        return v
+    if kind == _FLOAT:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ScenarioError(key, f"must be a number, got {v!r}")
+        if not math.isfinite(v):
+            raise ScenarioError(key, f"must be finite, got {v!r}")
+        return float(v)
+    ndim = 2 if kind == _MATRIX else 1
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(key, f"must be a {kind} of numbers, got {v!r}") from None
+    if ndim == 1 and a.ndim == 0:
+        a = a[None]
+    if a.ndim != ndim or a.size == 0:
+        raise ScenarioError(key, f"must be a non-empty {kind} (a {ndim}-D array), got {v!r}")
+    if not np.all(np.isfinite(a)):
+        raise ScenarioError(key, "must hold finite numbers only")
+    return a
+
+
+def _require(key: str, ok: bool, message: str) -> None:
+    if not ok:
+        raise ScenarioError(key, message)
+
+
+def scenario_from_dict(data: dict[str, Any]) -> Scenario:
+    """A validated :class:`Scenario` from a nested dict (parsed TOML).
+
+    Raises
+    ------
+    ScenarioError
+        For unknown sections or keys, wrong types or shapes, bad values, and designs
+        that fail the method's conditions; the message names the key.
+    """
+    if not isinstance(data, dict):
+        raise ScenarioError("scenario", "must be a table of sections")
+    for section, table in data.items():
+        if section not in SCHEMA:
+            raise ScenarioError(section, f"unknown section; known sections: {sorted(SCHEMA)}")
+        if not isinstance(table, dict):
+            raise ScenarioError(section, "must be a table ([section])")
+        for key in table:
+            if key not in SCHEMA[section]:
+                raise ScenarioError(
+                    f"{section}.{key}", f"unknown key; known keys: {sorted(SCHEMA[section])}"
+                )
+    v = {
+        s: {k: _typed(f"{s}.{k}", SCHEMA[s][k], x) for k, x in data.get(s, {}).items()}
+        for s in SCHEMA
+    }
+    sim, cmd, pl, md, ct, net, obs, lya, cmp = (v[s] for s in SCHEMA)
+
+    # -- simulation
+    for k in ("t1", "sample_period", "rtol", "atol", "divergence_bound"):
+        if k in sim:
+            _require(f"simulation.{k}", sim[k] > 0, f"must be > 0, got {sim[k]}")
+    for k in ("substeps", "max_steps", "save_every"):
+        if k in sim:
+            _require(f"simulation.{k}", sim[k] >= 1, f"must be >= 1, got {sim[k]}")
+    if "solver" in sim:
+        _require("simulation.solver", sim["solver"] in SOLVERS, f"must be one of {SOLVERS}, got {sim['solver']!r}")
+    Ts = sim.pop("sample_period", 0.01)
+    try:
+        simulation = SimulationConfig(**sim)
+        simulation.num_samples(Ts)
+    except ValueError as e:
+        raise ScenarioError("simulation", str(e)) from None
+
+    # -- command
+    if "kind" in cmd:
+        _require("command.kind", cmd["kind"] in COMMAND_KINDS, f"must be one of {COMMAND_KINDS}, got {cmd['kind']!r}")
+    if "period" in cmd:
+        _require("command.period", cmd["period"] > 0, f"must be > 0, got {cmd['period']}")
+    command = Command(**cmd)
+
+    # -- plant
+    x0 = pl.pop("initial_state", None)
+    for k in ("xi_power_z1", "xi_power_z2"):
+        if k in pl:
+            _require(f"plant.{k}", pl[k] >= 0, f"must be a non-negative integer, got {pl[k]}")
+    _require("plant.xi_u", pl.get("xi_u", 1.0) != 0, "the input gain must be nonzero")
+    plant = CDC2002Plant(**pl)
+    if x0 is not None:
+        _require("plant.initial_state", x0.shape == (plant.order,), f"must have {plant.order} entries, got {x0.shape[0]}")
+
+    # -- design model
+    d = _paper_model()
+    F0 = md.get("F0", np.asarray(d.F0))
+    q = F0.shape[0]
+    _require("model.F0", F0.shape == (q, q), f"must be square, got shape {F0.shape}")
+    for k in ("g0", "h0"):
+        val = md.get(k, np.asarray(getattr(d, k)))
+        _require(f"model.{k}", val.shape == (q,), f"must have {q} entries to match F0, got {val.shape[0]}")
+    _require("model.b", md.get("b", 1.0) != 0, "the model's input gain b must be nonzero")
+    model = DesignModel(
+        F0=F0, g0=md.get("g0", d.g0), h0=md.get("h0", d.h0), a=md.get("a", d.a), b=md.get("b", d.b)
+    )
+    _require(
+        "model.a",
+        model.relative_degree == plant.relative_degree,
+        f"relative degree r={model.relative_degree} (len(a)) must equal the plant's "
+        f"r={plant.relative_degree}",
+    )
+    _require("model.F0", model.order <= plant.order, f"model order m={model.order} exceeds the plant's n={plant.order}")
+
+    # -- controller
+    tf_keys = {"num", "den"} & ct.keys()
+    ss_keys = {"Ac", "bc", "cc", "dc"} & ct.keys()
+    if tf_keys and ss_keys:
+        raise ScenarioError("controller", "give either num/den or Ac/bc/cc/dc, not both")
+    if ss_keys:
+        missing = {"Ac", "bc", "cc", "dc"} - ss_keys
+        _require("controller", not missing, f"state-space form needs all of Ac, bc, cc, dc; missing {sorted(missing)}")
+        nc = ct["Ac"].shape[0]
+        _require("controller.Ac", ct["Ac"].shape == (nc, nc), f"must be square, got {ct['Ac'].shape}")
+        for k in ("bc", "cc"):
+            _require(f"controller.{k}", ct[k].shape == (nc,), f"must have {nc} entries, got {ct[k].shape[0]}")
+        controller = LinearController(ct["Ac"], ct["bc"], ct["cc"], ct["dc"])
+    elif tf_keys:
+        _require("controller", tf_keys == {"num", "den"}, "transfer-function form needs both num and den")
+        _require("controller.den", ct["den"][0] != 0, "leading coefficient must be nonzero")
+        _require("controller.num", ct["num"].shape[0] <= ct["den"].shape[0], "improper: len(num) > len(den)")
+        _require("controller.den", ct["den"].shape[0] >= 2, "the controller must be dynamic (len(den) >= 2)")
+        controller = LinearController.from_transfer_function(ct["num"], ct["den"])
+    else:
+        controller = _paper_controller()
+
+    # -- network
+    for k in ("F", "G"):
+        if k in net:
+            _require(f"network.{k}", net[k] > 0, f"adaptation gain must be > 0, got {net[k]}")
+    if "k" in net:
+        _require("network.k", net["k"] >= 0, f"sigma-modification gain must be >= 0, got {net['k']}")
+    for k in ("hidden", "window"):
+        if k in net:
+            _require(f"network.{k}", net[k] >= 1, f"must be >= 1, got {net[k]}")
+    for k in ("delay", "slope"):
+        if k in net:
+            _require(f"network.{k}", net[k] > 0, f"must be > 0, got {net[k]}")
+    if "init_scale" in net:
+        _require("network.init_scale", net["init_scale"] >= 0, f"must be >= 0, got {net['init_scale']}")
+    network = NetworkConfig(**net)
+    _require(
+        "network.window",
+        network.window >= plant.order,
+        f"window n1={network.window} is smaller than the plant order n={plant.order}; (15) needs n1 >= n",
+    )
+    n_eta = 1 + (network.window - plant.relative_degree) + network.window
+    if network.N0 is not None:
+        _require("network.N0", network.N0.shape == (n_eta, network.hidden), f"must have shape ({n_eta}, {network.hidden}) = (len(eta), hidden), got {network.N0.shape}")
+    if network.M0 is not None:
+        _require("network.M0", network.M0.shape == (network.hidden + 1,), f"must have {network.hidden + 1} entries (hidden + 1), got {network.M0.shape[0]}")
+
+    # -- observer
+    if "variant" in obs:
+        _require("observer.variant", obs["variant"] in OBSERVER_VARIANTS, f"must be one of {OBSERVER_VARIANTS}, got {obs['variant']!r}")
+    if "speed" in obs:
+        _require("observer.speed", obs["speed"] > 0 and obs["speed"] != 1.0, f"must be > 0 and != 1, got {obs['speed']}")
+    observer = ObserverConfig(**obs)
+
+    # -- compensator
+    explicit = [k for k in ("A", "B", "c", "d") if k in cmp]
+    _require("compensator", len(explicit) in (0, 4), f"explicit matrices need all of A, B, c, d; got only {explicit}")
+    for k in ("lqr_R", "ltr_q"):
+        if k in cmp:
+            _require(f"compensator.{k}", cmp[k] > 0, f"must be > 0, got {cmp[k]}")
+    compensator = CompensatorConfig(**cmp)
+
+    scenario = Scenario(
+        plant=plant,
+        model=model,
+        controller=controller,
+        command=command,
+        network=network,
+        observer=observer,
+        compensator=compensator,
+        Q=lya.get("Q"),
+        simulation=simulation,
+        sample_period=Ts,
+        plant_x0=x0,
+    )
+    validate(scenario)
+    return scenario
+
+
+def _shape_checks(scenario: Scenario, nx: int, nz: int) -> None:
+    """Shapes of the optional matrices, for an error dynamics of size nx with nz outputs."""
+    cfg = scenario.compensator
+    if cfg.enabled and cfg.A is not None:
+        nd = cfg.A.shape[0]
+        _require("compensator.A", cfg.A.shape == (nd, nd), f"must be square, got {cfg.A.shape}")
+        _require("compensator.B", cfg.B.shape == (nd, nz), f"must have shape ({nd}, {nz}), got {cfg.B.shape}")
+        _require("compensator.c", cfg.c.shape == (nd,), f"must have {nd} entries, got {cfg.c.shape[0]}")
+        _require("compensator.d", cfg.d.shape == (nz,), f"must have {nz} entries, got {cfg.d.shape[0]}")
+    if cfg.enabled and cfg.lqr_Q is not None:
+        _require("compensator.lqr_Q", cfg.lqr_Q.shape == (nx, nx), f"must have shape ({nx}, {nx}), got {cfg.lqr_Q.shape}")
+    nd = 0 if not cfg.enabled else (nx if cfg.A is None else cfg.A.shape[0])
+    ne = nx + nd
+    if scenario.Q is not None:
+        _require("lyapunov.Q", scenario.Q.shape == (ne, ne), f"must have shape ({ne}, {ne}), got {scenario.Q.shape}")
+    if scenario.observer.K is not None:
+        nzo = nz + nd
+        _require("observer.K", scenario.observer.K.shape == (ne, nzo), f"must have shape ({ne}, {nzo}), got {scenario.observer.K.shape}")
+
+
+_CHECK_KEYS = {
+    "controller": "controller",
+    "observer": "observer.K" ,
+    "lyapunov": "lyapunov.Q",
+    "compensator": "compensator",
+}
+
+
+def validate(scenario: Scenario) -> None:
+    """Check the design conditions eagerly, raising :class:`ScenarioError` naming keys.
+
+    Abar Hurwitz (the controller stabilises the design model), ``Q`` positive definite,
+    ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
+    """
+    ref = reference_model(scenario.model, scenario.controller)
+    nx, nz = ref.Abar.shape[0], ref.Cbar.shape[0]
+    _shape_checks(scenario, nx, nz)
+    ev = eigenvalues(ref.Abar)
+    _require("controller", bool(np.all(ev.real < 0)), f"Abar of (4) is not Hurwitz (eigenvalues {np.round(ev, 4)}); the controller does not stabilise the design model")
+    if scenario.compensator.enabled and scenario.compensator.lqr_Q is not None:
+        Ql = np.asarray(scenario.compensator.lqr_Q)
+        _require("compensator.lqr_Q", np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0, "must be symmetric positive semi-definite")
+    loop = build(scenario, checks=False)
+    for ok, message in loop.design_checks():
+        if not bool(ok):
+            section = message.split(":")[0]
+            key = _CHECK_KEYS.get(section, section)
+            if section == "observer" and scenario.observer.K is None:
+                key = "observer.speed"
+            raise ScenarioError(key, message.split(": ", 1)[1])
+    for name in ("P", "M0", "N0"):
+        _require(
+            {"P": "lyapunov.Q", "M0": "network.M0", "N0": "network.N0"}[name],
+            bool(jnp.all(jnp.isfinite(getattr(loop, name)))),
+            f"the design produced a non-finite {name}",
+        )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; see :data:`SCHEMA` for the keys."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ScenarioError(str(path), f"cannot read the file ({e.strerror})") from None
+    return loads_scenario(text, source=str(path))
+
+
+def loads_scenario(text: str, *, source: str = "<string>") -> Scenario:
+    """Parse and validate scenario TOML text."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(source, f"malformed TOML ({e})") from None
+    return scenario_from_dict(data)
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
+    """The scenario as nested plain data, the inverse of :func:`scenario_from_dict`.
+
+    Only scenarios whose plant is the paper's :class:`CDC2002Plant` can be written.
+    """
+    if not isinstance(scenario.plant, CDC2002Plant):
+        raise ValueError("only scenarios with a CDC2002Plant plant can be written as TOML")
+
+    def num(x):
+        a = np.asarray(x, dtype=float)
+        return float(a) if a.ndim == 0 else a.tolist()
+
+    s = scenario
+    sim = {
+        "t1": s.simulation.t1, "sample_period": s.sample_period,
+        "substeps": s.simulation.substeps, "solver": s.simulation.solver,
+        "adaptive": s.simulation.adaptive, "rtol": s.simulation.rtol,
+        "atol": s.simulation.atol, "max_steps": s.simulation.max_steps,
+        "divergence_bound": s.simulation.divergence_bound,
+        "save_every": s.simulation.save_every,
+    }  # fmt: skip
+    plant = {c: num(getattr(s.plant, c)) for c in _PLANT_COEFFS}
+    plant |= {"xi_power_z1": s.plant.xi_power_z1, "xi_power_z2": s.plant.xi_power_z2}
+    if s.plant_x0 is not None:
+        plant["initial_state"] = num(s.plant_x0)
+    n = s.network
+    network = {
+        "enabled": n.enabled, "hidden": n.hidden, "delay": n.delay, "window": n.window,
+        "bias": num(n.bias), "slope": num(n.slope), "F": num(n.F), "G": num(n.G),
+        "k": num(n.k), "init_seed": int(n.init_seed), "init_scale": num(n.init_scale),
+    }  # fmt: skip
+    for k in ("N0", "M0"):
+        if getattr(n, k) is not None:
+            network[k] = num(getattr(n, k))
+    out = {
+        "simulation": sim,
+        "command": {"kind": s.command.kind, "amplitude": num(s.command.amplitude), "period": num(s.command.period)},
+        "plant": plant,
+        "model": {"F0": num(s.model.F0), "g0": num(s.model.g0), "h0": num(s.model.h0), "a": num(s.model.a), "b": num(s.model.b)},
+        "controller": {"Ac": num(s.controller.Ac), "bc": num(s.controller.bc), "cc": num(s.controller.cc), "dc": num(s.controller.dc)},
+        "network": network,
+        "observer": {"variant": s.observer.variant, "speed": num(s.observer.speed)},
+        "compensator": {"enabled": s.compensator.enabled, "lqr_R": num(s.compensator.lqr_R), "ltr_q": num(s.compensator.ltr_q)},
+    }
+    if s.observer.K is not None:
+        out["observer"]["K"] = num(s.observer.K)
+    if s.Q is not None:
+        out["lyapunov"] = {"Q": num(s.Q)}
+    for k in ("lqr_Q", "A", "B", "c", "d"):
+        if getattr(s.compensator, k) is not None:
+            out["compensator"][k] = num(getattr(s.compensator, k))
+    return out
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """TOML text that :func:`loads_scenario` reads back to the same scenario."""
+    lines = []
+    for section, table in scenario_to_dict(scenario).items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    return "\n".join(lines)
