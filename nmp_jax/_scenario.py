@@ -70,7 +70,7 @@ class NetworkConfig(eqx.Module):
 class ObserverConfig(eqx.Module):
     """``[observer]``: the error observer (21)."""
 
-    variant: str = eqx.field(default="printed", static=True)
+    variant: str = eqx.field(default="known_input", static=True)
     speed: Array = numeric(3.0)
     K: Array | None = None
 
