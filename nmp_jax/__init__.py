@@ -1,6 +1,7 @@
 """nmp_jax: a differentiable JAX simulator of the adaptive output-feedback method of
 Hovakimyan, Yang and Calise (IEEE CDC 2002) for non-minimum-phase nonlinear plants."""
 
+from ._analysis import adaptation_frequency_response as adaptation_frequency_response
 from ._buffer import RingBuffer as RingBuffer
 from ._closed_loop import ClosedLoop as ClosedLoop
 from ._closed_loop import LoopState as LoopState
@@ -21,6 +22,10 @@ from ._linear import observer_gain_scaled_poles as observer_gain_scaled_poles
 from ._linear import solve_lyapunov as solve_lyapunov
 from ._linear import solve_sylvester as solve_sylvester
 from ._linear import transfer_function_to_ss as transfer_function_to_ss
+from ._metrics import max_abs as max_abs
+from ._metrics import run_metrics as run_metrics
+from ._metrics import tracking_max as tracking_max
+from ._metrics import tracking_rms as tracking_rms
 from ._network import AdaptiveElement as AdaptiveElement
 from ._network import initial_weights as initial_weights
 from ._observer import ErrorObserver as ErrorObserver

@@ -1,0 +1,171 @@
+"""Command line: ``nmp-jax simulate | reproduce``.
+
+Errors in the input are printed as one line naming the key, with exit status 2; no
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+
+def _enable_x64() -> None:
+    # The command line computes in float64 (the library never flips this on import).
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _load(config: str | None):
+    import nmp_jax as nj
+    from nmp_jax.examples import cdc2002
+
+    return cdc2002.scenario() if config is None else nj.load_scenario(config)
+
+
+def _json_number(x) -> float | None:
+    x = float(np.asarray(x))
+    return x if math.isfinite(x) else None
+
+
+def _describe(label: str, result) -> str:
+    from nmp_jax._metrics import tracking_rms
+
+    status = result.status_name
+    line = f"{label}: {status}"
+    if status != "finished":
+        line += f" at t = {float(result.t_diverged):.3f} s"
+    return line + f", RMS |y_ref - y| = {float(tracking_rms(result)):.4g}"
+
+
+def cmd_simulate(args) -> int:
+    import nmp_jax as nj
+
+    scenario = _load(args.config)
+    result = nj.run(scenario, network_enabled=False if args.no_network else None)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, **result.to_numpy())
+    print(_describe("run", result))
+    print(f"wrote {out}")
+    return 0
+
+
+def _variant(scenario, *, variant: str | None = None, compensator: bool | None = None):
+    s = scenario
+    if variant is not None:
+        s = replace(s, observer=replace(s.observer, variant=variant))
+    if compensator is not None:
+        s = replace(s, compensator=replace(s.compensator, enabled=compensator))
+    return s
+
+
+def reproduction_runs(scenario) -> dict[str, object]:
+    """The runs behind Figs. 2-3 and ``metrics.json``, by name."""
+    import nmp_jax as nj
+
+    runs = {
+        "nominal": nj.run(_variant(scenario, compensator=False), network_enabled=False),
+        "compensator_only": nj.run(_variant(scenario, compensator=True), network_enabled=False),
+    }
+    for variant in ("known_input", "printed"):
+        for comp in (True, False):
+            name = f"nn_{variant}" + ("" if comp else "_no_compensator")
+            runs[name] = nj.run(_variant(scenario, variant=variant, compensator=comp), network_enabled=True)
+    return runs
+
+
+def cmd_reproduce(args) -> int:
+    import nmp_jax as nj
+    from nmp_jax import plots
+    from nmp_jax._metrics import run_metrics
+
+    t0 = time.perf_counter()
+    scenario = _load(args.config)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = reproduction_runs(scenario)
+    variant = scenario.observer.variant
+    main_nn = f"nn_{variant}" + ("" if scenario.compensator.enabled else "_no_compensator")
+    fig = plots.output_response({"without NN": runs["nominal"], "with NN": runs[main_nn]})
+    fig.savefig(out / "fig2.png", dpi=120)
+    fig = plots.modelling_error(runs[main_nn])
+    fig.savefig(out / "fig3.png", dpi=120)
+    fig = plots.observer_comparison(
+        {"known_input observer": runs["nn_known_input"], "printed observer (21)": runs["nn_printed"]},
+        t_max=min(20.0, scenario.simulation.t1),
+    )
+    fig.savefig(out / "fig_observers.png", dpi=120)
+    metrics = {}
+    for name, r in runs.items():
+        m = run_metrics(r)
+        metrics[name] = {
+            "status": r.status_name,
+            "t_diverged": _json_number(r.t_diverged),
+            **{k: _json_number(v) for k, v in m.items() if k not in ("status", "t_diverged")},
+        }
+    # Why an observer variant holds or fails: min Re W(j omega) (nmp_jax._analysis)
+    omega = np.logspace(-3, 3, 2000)
+    passivity = {}
+    for v in ("known_input", "printed"):
+        W = nj.adaptation_frequency_response(nj.build(_variant(scenario, variant=v)), omega)
+        i = int(np.argmin(np.real(W)))
+        passivity[v] = {"min_re_W": float(np.real(W[i])), "at_omega_rad_s": float(omega[i])}
+    summary = {
+        "runs": metrics,
+        "adaptation_passivity": passivity,
+        "figure2_runs": {"without NN": "nominal", "with NN": main_nn},
+        "scenario": args.config or "nmp_jax/examples/cdc2002.toml",
+        "wall_time_s": round(time.perf_counter() - t0, 2),
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    for name, r in runs.items():
+        print(_describe(name, r))
+    print(f"wrote {out / 'fig2.png'}, {out / 'fig3.png'}, {out / 'fig_observers.png'}, {out / 'metrics.json'}")
+    return 0
+
+
+def make_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="nmp-jax",
+        description="Adaptive output-feedback control of non-minimum-phase plants "
+        "(Hovakimyan, Yang & Calise, CDC 2002), simulated in JAX.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("simulate", help="simulate one scenario and write its arrays")
+    s.add_argument("--config", help="scenario TOML (default: the paper's example)")
+    s.add_argument("--out", required=True, help="output .npz")
+    s.add_argument("--no-network", action="store_true", help="the nominal loop (u_NN = 0)")
+    s.set_defaults(func=cmd_simulate)
+    r = sub.add_parser("reproduce", help="reproduce Figs. 2 and 3 of the paper")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--config", help="scenario TOML (default: the paper's example)")
+    r.set_defaults(func=cmd_reproduce)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = make_parser().parse_args(argv)
+    _enable_x64()
+    from nmp_jax import ScenarioError
+
+    try:
+        return args.func(args)
+    except ScenarioError as e:
+        print(f"nmp-jax: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("nmp-jax: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
