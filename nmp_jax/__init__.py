@@ -12,6 +12,7 @@ from ._compensator import Compensator as Compensator
 from ._compensator import augmented_error_matrix as augmented_error_matrix
 from ._compensator import design_compensator as design_compensator
 from ._design import DesignModel as DesignModel
+from ._disturbance import Disturbance as Disturbance
 from ._design import LinearController as LinearController
 from ._design import ReferenceModel as ReferenceModel
 from ._design import reference_model as reference_model
@@ -22,7 +23,6 @@ from ._linear import observer_gain_scaled_poles as observer_gain_scaled_poles
 from ._linear import solve_lyapunov as solve_lyapunov
 from ._linear import solve_sylvester as solve_sylvester
 from ._linear import transfer_function_to_ss as transfer_function_to_ss
-from ._metrics import max_abs as max_abs
 from ._metrics import run_metrics as run_metrics
 from ._metrics import tracking_max as tracking_max
 from ._metrics import tracking_rms as tracking_rms
@@ -46,6 +46,7 @@ from ._scenario import scenario_to_dict as scenario_to_dict
 from ._scenario import scenario_to_toml as scenario_to_toml
 from ._scenario import validate as validate
 from ._simulate import Result as Result
+from ._simulate import RunningMetrics as RunningMetrics
 from ._simulate import SimulationConfig as SimulationConfig
 from ._simulate import Status as Status
 from ._simulate import simulate as simulate

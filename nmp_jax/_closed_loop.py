@@ -11,12 +11,14 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
 from ._buffer import RingBuffer, buffer_length
 from ._command import Command
 from ._compensator import Compensator, augmented_error_matrix
+from ._disturbance import Disturbance
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
 from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
 from ._network import AdaptiveElement
@@ -36,16 +38,25 @@ class LoopState(eqx.Module):
     N: Array
 
 
+class Held(NamedTuple):
+    """What the sampler holds over ``[t_k, t_k+1)``."""
+
+    eta: Array  # the network input (15)
+    y_noise: Array  # the measurement noise on y
+
+
 class Signals(NamedTuple):
     """Every signal of the loop at one instant (not states: functions of them)."""
 
     yc: Array
-    y: Array
+    y: Array  # the true plant output
+    y_meas: Array  # what the controller measures (y + noise)
     y_ref: Array
     u_ec: Array
     u_nn: Array
     u_dc: Array
-    u: Array
+    u: Array  # the controller's output, u_ec - u_NN - u_dc
+    u_plant: Array  # what the plant receives (disturbed, saturated)
     z: Array  # (20): [y_l - y; x_cl - xc]
     z_obs: Array  # what the observer measures: z, or [z; x_dc] with the compensator
     E: Array  # (18) (or E_a of (26)): the true error, for reporting only
@@ -71,7 +82,7 @@ class ClosedLoop(eqx.Module):
     plant_x0: Array
     M0: Array
     N0: Array
-    input_disturbance: Array
+    disturbance: Disturbance
     sample_period: float = eqx.field(static=True)
     delay_steps: int = eqx.field(static=True)
     window: int = eqx.field(static=True)
@@ -103,14 +114,17 @@ class ClosedLoop(eqx.Module):
         )
 
     def sample(
-        self, buffer: RingBuffer, y_k: Array, u_before: Array
-    ) -> tuple[RingBuffer, Array]:
+        self, k: Array, buffer: RingBuffer, x: LoopState, u_before: Array
+    ) -> tuple[RingBuffer, Held]:
         """At ``t_k``: store ``(u(t_k^-), y(t_k))`` and assemble ``eta_k`` of (15).
 
         ``eta = [1, u(t), u(t-d), ..., u(t-(n1-r-1)d), y(t), ..., y(t-(n1-1)d)]``; the
         current-input entry is ``u(t_k^-)``, which breaks the algebraic loop of
-        Assumption 2. ``eta_k`` is then held over ``[t_k, t_k+1)``.
+        Assumption 2. ``eta_k`` (and the noise sample) is then held over
+        ``[t_k, t_k+1)``. ``u`` is the controller's own output, the signal it knows.
         """
+        y_noise = self.disturbance.noise(k, u_before.dtype)
+        y_k = self.plant.output(x.plant) + y_noise
         buffer = buffer.push(jnp.stack([u_before, y_k]))
         r, n1, D = self.model.relative_degree, self.window, self.delay_steps
         eta = jnp.concatenate(
@@ -120,20 +134,23 @@ class ClosedLoop(eqx.Module):
                 buffer.taps(1, n1, D),
             ]
         )
-        return buffer, eta
+        return buffer, Held(eta, y_noise)
 
     # -- the continuous part -----------------------------------------------------
-    def signals(self, t: Array, x: LoopState, eta: Array) -> Signals:
-        """All signals at time ``t`` for state ``x`` and held network input ``eta``."""
+    def signals(self, t: Array, x: LoopState, held: Held) -> Signals:
+        """All signals at time ``t`` for state ``x`` and the sampler's ``held`` values."""
         yc = self.command(t)
         y = self.plant.output(x.plant)
+        y_meas = y + held.y_noise
         y_ref = self.reference.output(x.reference)
-        e = yc - y
+        e = yc - y_meas
         u_ec = self.controller.output(x.controller, e)
         nc = self.controller.order
-        z = jnp.concatenate([jnp.reshape(y_ref - y, (1,)), x.reference[-nc:] - x.controller])
+        z = jnp.concatenate(
+            [jnp.reshape(y_ref - y_meas, (1,)), x.reference[-nc:] - x.controller]
+        )
         if self.network_enabled:
-            u_nn = self.network.output(x.M, x.N, eta)
+            u_nn = self.network.output(x.M, x.N, held.eta)
         else:
             u_nn = jnp.zeros_like(y)
         if self.compensator is None:
@@ -143,20 +160,21 @@ class ClosedLoop(eqx.Module):
             u_dc = self.compensator.output(x.compensator, z)
             z_obs = jnp.concatenate([z, x.compensator])
         # (12) and (23): u_dc enters in the same channel as u_NN (see _compensator.py)
-        u = u_ec - u_nn - u_dc + self.input_disturbance
+        u = u_ec - u_nn - u_dc
         xi, z0 = self.plant.split(x.plant)
         q = self.model.F0.shape[0]
         E = x.reference - jnp.concatenate([xi, z0[:q], x.controller])  # (18)
         if self.compensator is not None:
             E = jnp.concatenate([E, x.compensator])
-        return Signals(yc, y, y_ref, u_ec, u_nn, u_dc, u, z, z_obs, E)
+        u_plant = self.disturbance.plant_input(t, u)
+        return Signals(yc, y, y_meas, y_ref, u_ec, u_nn, u_dc, u, u_plant, z, z_obs, E)
 
-    def vector_field(self, t: Array, x: LoopState, eta: Array) -> LoopState:
-        """Right-hand side of the continuous part, ``eta`` held."""
-        s = self.signals(t, x, eta)
+    def vector_field(self, t: Array, x: LoopState, held: Held) -> LoopState:
+        """Right-hand side of the continuous part, the sampler's values held."""
+        s = self.signals(t, x, held)
         if self.network_enabled:
             M_dot, N_dot = self.network.weight_rates(
-                x.M, x.N, eta, x.E_hat, self.P @ self.observer.bbar
+                x.M, x.N, held.eta, x.E_hat, self.P @ self.observer.bbar
             )
         else:
             M_dot, N_dot = jnp.zeros_like(x.M), jnp.zeros_like(x.N)
@@ -165,8 +183,8 @@ class ClosedLoop(eqx.Module):
         else:
             dc_dot = self.compensator.vector_field(x.compensator, s.z)
         return LoopState(
-            plant=self.plant.vector_field(x.plant, s.u),
-            controller=self.controller.vector_field(x.controller, s.yc - s.y),
+            plant=self.disturbance.active_plant(t, self.plant).vector_field(x.plant, s.u_plant),
+            controller=self.controller.vector_field(x.controller, s.yc - s.y_meas),
             reference=self.reference.vector_field(x.reference, s.yc),
             E_hat=self.observer.vector_field(x.E_hat, s.z_obs, s.u_nn),
             compensator=dc_dot,
@@ -174,13 +192,14 @@ class ClosedLoop(eqx.Module):
             N=N_dot,
         )
 
-    def modelling_errors(self, x: LoopState, u: Array) -> tuple[Array, Array]:
-        """``Delta1`` (11) and ``Delta2`` (9), from the plant and the design model."""
-        xi, z0 = self.plant.split(x.plant)
+    def modelling_errors(self, t: Array, x: LoopState, u: Array) -> tuple[Array, Array]:
+        """``Delta1`` (11) and ``Delta2`` (9), from the plant in force and the model."""
+        plant = self.disturbance.active_plant(t, self.plant)
+        xi, z0 = plant.split(x.plant)
         q = self.model.F0.shape[0]
         z1 = z0[:q]
-        delta1 = self.model.delta1(self.plant.h(z0, xi, u), z1, xi, u)
-        delta2 = self.model.delta2(self.plant.internal(z0, xi)[:q], z1, xi[0])
+        delta1 = self.model.delta1(plant.h(z0, xi, u), z1, xi, u)
+        delta2 = self.model.delta2(plant.internal(z0, xi)[:q], z1, xi[0])
         return delta1, delta2
 
     def design_checks(self) -> list[tuple[Array, str]]:
@@ -227,7 +246,7 @@ def assemble(
     Q: Array | None = None,
     compensator: Compensator | None = None,
     plant_x0: Array | None = None,
-    input_disturbance: Array | float = 0.0,
+    disturbance: Disturbance | None = None,
     checks: bool = True,
 ) -> ClosedLoop:
     """Assemble the loop: reference model (4), observer (21), ``P`` of (22), and (26).
@@ -268,8 +287,8 @@ def assemble(
         The Section 4 compensator, or ``None``.
     plant_x0
         Initial plant state; zero by default.
-    input_disturbance
-        A constant added to the plant input.
+    disturbance
+        Measurement noise, input disturbance, saturation, plant fault; none by default.
     checks
         Attach :meth:`ClosedLoop.design_checks` as ``eqx.error_if`` runtime checks.
     """
@@ -291,6 +310,9 @@ def assemble(
         )
     if window <= model.relative_degree:
         raise ValueError(f"`window` n1={window} must exceed the relative degree r.")
+    if disturbance is not None and disturbance.fault_plant is not None:
+        if jax.tree_util.tree_structure(disturbance.fault_plant) != jax.tree_util.tree_structure(plant):
+            raise ValueError("`disturbance.fault_plant` must have the same structure as `plant`.")
     ref = reference_model(model, controller)
     A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
     if compensator is not None:
@@ -333,7 +355,7 @@ def assemble(
         plant_x0=x0,
         M0=M0,
         N0=N0,
-        input_disturbance=jnp.asarray(input_disturbance, dtype=float),
+        disturbance=Disturbance() if disturbance is None else disturbance,
         sample_period=float(sample_period),
         delay_steps=int(delay_steps),
         window=int(window),

@@ -19,12 +19,13 @@ import enum
 import diffrax
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from ._closed_loop import ClosedLoop, LoopState
-from ._solvers import ADAPTIVE_SOLVERS, SOLVERS, make_solver
+from ._closed_loop import ClosedLoop, LoopState, Signals
+from ._solvers import ADAPTIVE_SOLVERS, SOLVERS, explicit_rk_step, make_solver, tableau_of
 
 
 class Status(enum.IntEnum):
@@ -60,6 +61,11 @@ class SimulationConfig(eqx.Module):
         A state entry beyond this magnitude counts as divergence.
     save_every
         Keep every ``save_every``-th sample in the result (down-sampling).
+    stepper
+        Fixed-step explicit solvers: ``"unrolled"`` (default) runs the solver's Butcher
+        tableau with its stages unrolled; ``"diffrax"`` calls the solver's own
+        ``step`` (identical numbers, slower on CPU). Implicit solvers always use
+        ``"diffrax"``.
     """
 
     t1: float = eqx.field(default=90.0, static=True)
@@ -71,8 +77,11 @@ class SimulationConfig(eqx.Module):
     max_steps: int = eqx.field(default=4096, static=True)
     divergence_bound: float = eqx.field(default=1e6, static=True)
     save_every: int = eqx.field(default=1, static=True)
+    stepper: str = eqx.field(default="unrolled", static=True)
 
     def __check_init__(self):
+        if self.stepper not in ("unrolled", "diffrax"):
+            raise ValueError(f"`stepper` must be 'unrolled' or 'diffrax', got {self.stepper!r}.")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown `solver` {self.solver!r}; choose one of {SOLVERS}.")
         if self.adaptive and self.solver not in ADAPTIVE_SOLVERS:
@@ -104,13 +113,45 @@ class SimulationConfig(eqx.Module):
         return K
 
 
+class RunningMetrics(eqx.Module):
+    """Statistics accumulated at *every* sample instant while the run is alive, so they
+    do not depend on ``save_every`` and need no stored trajectory."""
+
+    count: Array  # samples accumulated
+    sum_e2: Array  # sum of (y_ref - y)^2
+    sum_t_abs_e: Array  # sum of t |y_ref - y|
+    sum_u2: Array  # sum of u^2
+    max_abs_e: Array
+    max_abs_u: Array
+    max_abs_u_nn: Array
+
+    @classmethod
+    def zeros(cls, dtype) -> RunningMetrics:
+        z = jnp.zeros((), dtype)
+        return cls(jnp.zeros((), jnp.int32), z, z, z, z, z, z)
+
+    def update(self, alive: Array, t: Array, e: Array, u: Array, u_nn: Array) -> RunningMetrics:
+        w = jnp.where(alive, 1.0, 0.0).astype(e.dtype)
+        ae = jnp.where(alive, jnp.abs(e), 0.0)
+        return RunningMetrics(
+            count=self.count + alive.astype(jnp.int32),
+            sum_e2=self.sum_e2 + w * ae**2,
+            sum_t_abs_e=self.sum_t_abs_e + w * t * ae,
+            sum_u2=self.sum_u2 + w * jnp.where(alive, u, 0.0) ** 2,
+            max_abs_e=jnp.maximum(self.max_abs_e, ae),
+            max_abs_u=jnp.maximum(self.max_abs_u, jnp.where(alive, jnp.abs(u), 0.0)),
+            max_abs_u_nn=jnp.maximum(self.max_abs_u_nn, jnp.where(alive, jnp.abs(u_nn), 0.0)),
+        )
+
+
 class Result(eqx.Module):
     """A simulated run: named arrays sampled at ``t`` (every ``save_every`` samples).
 
     Signals at a sample instant are right-continuous: taken just after the sample
     update, with the new ``eta`` held. After a divergence every entry is NaN; ``status``
-    and ``t_diverged`` say when it happened. Batched runs (``vmap``) carry a leading
-    batch axis on every field.
+    and ``t_diverged`` say when it happened. ``metrics`` are accumulated over every
+    sample instant up to the divergence (if any). Batched runs (``vmap``) carry a
+    leading batch axis on every field.
     """
 
     t: Array
@@ -118,6 +159,7 @@ class Result(eqx.Module):
     y_ref: Array
     yc: Array
     u: Array
+    u_plant: Array
     u_nn: Array
     u_dc: Array
     delta1: Array
@@ -130,10 +172,11 @@ class Result(eqx.Module):
     N_final: Array
     status: Array
     t_diverged: Array
+    metrics: RunningMetrics
 
     ARRAYS = (
-        "t", "y", "y_ref", "yc", "u", "u_nn", "u_dc", "delta1", "delta2", "E", "E_hat",
-        "norm_M", "norm_N",
+        "t", "y", "y_ref", "yc", "u", "u_plant", "u_nn", "u_dc", "delta1", "delta2", "E",
+        "E_hat", "norm_M", "norm_N",
     )  # fmt: skip
 
     @property
@@ -157,15 +200,15 @@ class Result(eqx.Module):
         return out
 
 
-def _record(loop: ClosedLoop, t: Array, x: LoopState, eta: Array) -> dict[str, Array]:
-    s = loop.signals(t, x, eta)
-    delta1, delta2 = loop.modelling_errors(x, s.u)
+def _record(loop: ClosedLoop, t: Array, x: LoopState, s: Signals) -> dict[str, Array]:
+    delta1, delta2 = loop.modelling_errors(t, x, s.u_plant)
     return dict(
         t=t,
         y=s.y,
         y_ref=s.y_ref,
         yc=s.yc,
         u=s.u,
+        u_plant=s.u_plant,
         u_nn=s.u_nn,
         u_dc=s.u_dc,
         delta1=delta1,
@@ -177,8 +220,8 @@ def _record(loop: ClosedLoop, t: Array, x: LoopState, eta: Array) -> dict[str, A
     )
 
 
-def _interval(loop, config, solver, term, t0, x, eta):
-    """Advance ``x`` over ``[t0, t0 + Ts]`` with ``eta`` held. Returns ``(x, ok)``."""
+def _interval(loop, config, solver, term, vf, t0, x, held):
+    """Advance ``x`` over ``[t0, t0 + Ts]`` with ``held`` fixed. Returns ``(x, ok)``."""
     Ts = loop.sample_period
     dt = Ts / config.substeps
     if config.adaptive:
@@ -189,7 +232,7 @@ def _interval(loop, config, solver, term, t0, x, eta):
             t0 + Ts,
             dt,
             x,
-            args=eta,
+            args=held,
             stepsize_controller=diffrax.PIDController(rtol=config.rtol, atol=config.atol),
             saveat=diffrax.SaveAt(t1=True),
             max_steps=config.max_steps,
@@ -197,21 +240,19 @@ def _interval(loop, config, solver, term, t0, x, eta):
         )
         x1 = jax.tree_util.tree_map(lambda a: a[-1], sol.ys)
         return x1, sol.result == diffrax.RESULTS.successful
-    state = solver.init(term, t0, t0 + dt, x, eta)
+    tableau = tableau_of(config.solver)
+    if tableau is not None and config.stepper == "unrolled":
+        for j in range(config.substeps):
+            x = explicit_rk_step(tableau, vf, t0 + j * dt, dt, x, held)
+        return x, jnp.array(True)
+    state = solver.init(term, t0, t0 + dt, x, held)
     ok = jnp.array(True)
     for j in range(config.substeps):
         ta = t0 + j * dt
         # eta jumps at t0, so the first step of the interval is told about the jump
-        x, _, _, state, res = solver.step(term, ta, ta + dt, x, eta, state, made_jump=j == 0)
+        x, _, _, state, res = solver.step(term, ta, ta + dt, x, held, state, made_jump=j == 0)
         ok = ok & (res == diffrax.RESULTS.successful)
     return x, ok
-
-
-def _bad(x: LoopState, bound: float) -> Array:
-    leaves = jax.tree_util.tree_leaves(x)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))
-    big = jnp.stack([jnp.max(jnp.abs(a), initial=0.0) for a in leaves]).max()
-    return ~finite | (big > bound)
 
 
 @eqx.filter_jit
@@ -236,36 +277,58 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
     S = config.save_every
     Ts = loop.sample_period
     solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol)
-    term = diffrax.ODETerm(lambda t, x, eta: loop.vector_field(t, x, eta))
-    x0 = loop.initial_state()
-    dtype = x0.plant.dtype
+    # The solver works on one flat vector (fewer, larger fused kernels per stage than
+    # the seven-leaf LoopState); the loop's own functions see the LoopState.
+    x0_tree = loop.initial_state()
+    x0, unravel = jax.flatten_util.ravel_pytree(x0_tree)
+    dtype = x0.dtype
+
+    def vf(t, x, held):
+        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held))[0]
+
+    term = diffrax.ODETerm(vf)
     zero = jnp.zeros((), dtype)
 
-    def sample_step(carry, k):
-        x, buffer, u_before, status, t_div = carry
+    def observe(k, x, buffer, u_before, status, metrics):
+        """The sample update at t_k, the signals just after it, and the metrics."""
         t = (k * Ts).astype(dtype)
-        buffer, eta = loop.sample(buffer, loop.plant.output(x.plant), u_before)
+        xt = unravel(x)
+        buffer, held = loop.sample(k, buffer, xt, u_before)
+        s = loop.signals(t, xt, held)
         alive = status == Status.FINISHED
-        rec = _record(loop, t, x, eta)
-        rec = jax.tree_util.tree_map(lambda a: jnp.where(alive, a, jnp.nan), rec)
+        metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
+        return t, xt, buffer, held, s, alive, metrics
+
+    def sample_step(carry, k, record: bool):
+        x, buffer, u_before, status, t_div, metrics = carry
+        t, xt, buffer, held, s, alive, metrics = observe(k, x, buffer, u_before, status, metrics)
+        rec = None
+        if record:
+            rec = jax.tree_util.tree_map(
+                lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s)
+            )
         # A dead run keeps stepping from a harmless state so that no inf/NaN enters
         # the computation (nor, under grad, its cotangents).
-        x_in = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), x, x0)
-        x_new, ok = _interval(loop, config, solver, term, t, x_in, eta)
-        bad = _bad(x_new, config.divergence_bound)
-        new_status = jnp.where(
-            ~alive, status, jnp.where(~ok, Status.SOLVER_FAILURE, jnp.where(bad, Status.DIVERGED, status))
-        )
-        failed_now = alive & (new_status != Status.FINISHED)
-        t_div = jnp.where(failed_now, t + Ts, t_div)
-        keep = alive & (new_status == Status.FINISHED)
-        x = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), x_new, x)
-        u_before = jnp.where(keep, loop.signals(t + Ts, x, eta).u, zero)
-        return (x, buffer, u_before, new_status, t_div), rec
+        x_in = jnp.where(alive, x, x0)
+        x_new, ok = _interval(loop, config, solver, term, vf, t, x_in, held)
+        # NaN compares false, so test "not within the bound"
+        bad = ~(jnp.max(jnp.abs(x_new)) <= config.divergence_bound)
+        failed = jnp.where(~ok, Status.SOLVER_FAILURE, Status.DIVERGED)
+        new_status = jnp.where(alive & (~ok | bad), failed, status).astype(status.dtype)
+        keep = new_status == Status.FINISHED
+        t_div = jnp.where(alive & ~keep, t + Ts, t_div)
+        x = jnp.where(keep, x_new, x)
+        u_before = jnp.where(keep, loop.signals(t + Ts, unravel(x), held).u, zero)
+        return (x, buffer, u_before, new_status, t_div, metrics), rec
 
     def save_block(carry, j):
-        carry, recs = jax.lax.scan(sample_step, carry, j * S + jnp.arange(S))
-        return carry, jax.tree_util.tree_map(lambda a: a[0], recs)
+        # record at the block's first sample, then S - 1 samples without recording
+        carry, rec = sample_step(carry, j * S, record=True)
+        if S > 1:
+            carry, _ = jax.lax.scan(
+                lambda c, k: sample_step(c, k, record=False), carry, j * S + jnp.arange(1, S)
+            )
+        return carry, rec
 
     carry0 = (
         x0,
@@ -273,21 +336,21 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
         zero,
         jnp.asarray(Status.FINISHED, jnp.int32),
         jnp.asarray(jnp.inf, dtype),
+        RunningMetrics.zeros(dtype),
     )
     carry, recs = jax.lax.scan(save_block, carry0, jnp.arange(K // S))
-    x, buffer, u_before, status, t_div = carry
+    x, buffer, u_before, status, t_div, metrics = carry
     # the final instant t1, with its own sample update
-    _, eta = loop.sample(buffer, loop.plant.output(x.plant), u_before)
-    alive = status == Status.FINISHED
-    last = _record(loop, jnp.asarray(K * Ts, dtype), x, eta)
-    last = jax.tree_util.tree_map(lambda a: jnp.where(alive, a, jnp.nan), last)
+    t, xt, _, _, s, alive, metrics = observe(jnp.asarray(K), x, buffer, u_before, status, metrics)
+    last = jax.tree_util.tree_map(lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s))
     recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
     # the time axis is known exactly, divergence or not
     recs["t"] = (jnp.arange(K // S + 1) * (S * Ts)).astype(dtype)
     return Result(
         **recs,
-        M_final=x.M,
-        N_final=x.N,
+        M_final=xt.M,
+        N_final=xt.N,
         status=status,
         t_diverged=t_div,
+        metrics=metrics,
     )

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import diffrax
+import jax
 import numpy as np
 
 _rk4_tableau = diffrax.ButcherTableau(
@@ -33,9 +34,65 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
+class Tableau(NamedTuple):
+    """An explicit Butcher tableau in diffrax's layout (``c`` and ``a_lower`` without
+    the first stage)."""
+
+    c: np.ndarray
+    a_lower: tuple[np.ndarray, ...]
+    b_sol: np.ndarray
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.b_sol)
+
+
+def tableau_of(name: str) -> Tableau | None:
+    """The Butcher tableau of an explicit solver (``None`` for implicit ones)."""
+    if name == "euler":  # diffrax's Euler has no tableau object
+        return Tableau(np.zeros(0), (), np.array([1.0]))
+    if name in _EXPLICIT:
+        t = _EXPLICIT[name].tableau
+        return Tableau(t.c, t.a_lower, t.b_sol)
+    return None
+
+
+def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args):
+    """One step of an explicit Runge-Kutta method, stages unrolled.
+
+    The same arithmetic as diffrax's ``AbstractERK.step`` on fixed steps, but the
+    stages are unrolled at trace time instead of run in a ``while_loop``; for the
+    small systems here that loop's per-iteration cost dominates on CPU (see
+    ``benchmarks/``). Stages that no output depends on (the FSAL stage) are skipped.
+    """
+    n = tableau.num_stages
+    a = [np.zeros(0)] + [np.asarray(ai) for ai in tableau.a_lower]
+    c = np.concatenate([[0.0], np.asarray(tableau.c)])
+    b = np.asarray(tableau.b_sol)
+    needed = [bool(b[i] != 0) for i in range(n)]
+    for i in reversed(range(n)):
+        if needed[i]:
+            for j in range(i):
+                needed[j] = needed[j] or bool(a[i][j] != 0)
+
+    def combine(coeffs, ks):
+        terms = [(float(w), k) for w, k in zip(coeffs, ks) if w != 0 and k is not None]
+        if not terms:
+            return y0
+        return jax.tree_util.tree_map(
+            lambda y, *kk: y + dt * sum(w * k for (w, _), k in zip(terms, kk)),
+            y0,
+            *[k for _, k in terms],
+        )
+
+    ks = []
+    for i in range(n):
+        ks.append(vf(t0 + c[i] * dt, combine(a[i], ks), args) if needed[i] else None)
+    return combine(b, ks)
+
+
 _EXPLICIT = {
     "rk4": RK4,
-    "euler": diffrax.Euler,
     "heun": diffrax.Heun,
     "midpoint": diffrax.Midpoint,
     "ralston": diffrax.Ralston,
@@ -50,7 +107,7 @@ _IMPLICIT = {
     "kvaerno4": diffrax.Kvaerno4,
     "kvaerno5": diffrax.Kvaerno5,
 }
-SOLVERS: tuple[str, ...] = tuple(_EXPLICIT) + tuple(_IMPLICIT)
+SOLVERS: tuple[str, ...] = ("euler",) + tuple(_EXPLICIT) + tuple(_IMPLICIT)
 # solvers with an embedded error estimate, usable with an adaptive step
 ADAPTIVE_SOLVERS: tuple[str, ...] = tuple(s for s in SOLVERS if s not in ("rk4", "euler"))
 
@@ -63,6 +120,8 @@ def make_solver(
     Implicit solvers get a ``VeryChord`` root finder with the given tolerances (on
     fixed steps there is no step-size controller to lend its tolerances).
     """
+    if name == "euler":
+        return diffrax.Euler()
     if name in _EXPLICIT:
         return _EXPLICIT[name]()
     if name in _IMPLICIT:

@@ -1,0 +1,65 @@
+"""Disturbances and faults of a robustness study: measurement noise, input disturbance,
+actuator saturation, and a step change of the plant at a given time."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, PRNGKeyArray
+
+from ._fields import numeric
+from ._plant import AbstractPlant
+
+
+class Disturbance(eqx.Module):
+    """What the world adds to the nominal loop. All off by default.
+
+    Parameters
+    ----------
+    noise_std
+        Standard deviation of the measurement noise on ``y`` (``None``: no noise, and
+        no random numbers drawn). A fresh Gaussian sample is
+        drawn at each sample instant and held over the interval (noise band-limited to
+        the sample rate), so every consumer of the measurement (controller, observer,
+        buffer) sees the same noisy ``y``; the plant and the reference model do not.
+    noise_key
+        PRNG key of the noise (per run; sample ``k`` uses ``fold_in(noise_key, k)``).
+    input_constant
+        A constant added to the plant input.
+    input_step, input_step_time
+        A step of size ``input_step`` added to the plant input from ``input_step_time``.
+    saturation
+        Actuator limit: the plant receives ``clip(u, -saturation, saturation)``.
+    fault_plant, fault_time
+        From ``fault_time`` on, the plant is ``fault_plant`` (same structure, other
+        numbers), e.g. a step change of one coefficient.
+    """
+
+    noise_std: Array | None = None
+    noise_key: PRNGKeyArray = eqx.field(default_factory=lambda: jax.random.PRNGKey(0))
+    input_constant: Array = numeric(0.0)
+    input_step: Array = numeric(0.0)
+    input_step_time: Array = numeric(float("inf"))
+    saturation: Array = numeric(float("inf"))
+    fault_plant: AbstractPlant | None = None
+    fault_time: Array = numeric(float("inf"))
+
+    def noise(self, k: Array, dtype) -> Array:
+        """The measurement noise held over sample interval ``k``."""
+        if self.noise_std is None:
+            return jnp.zeros((), dtype)
+        key = jax.random.fold_in(self.noise_key, k)
+        return jnp.asarray(self.noise_std, dtype) * jax.random.normal(key, (), dtype)
+
+    def plant_input(self, t: Array, u: Array) -> Array:
+        """The input the plant receives: disturbed, then saturated."""
+        u = u + self.input_constant + jnp.where(t >= self.input_step_time, self.input_step, 0.0)
+        return jnp.clip(u, -self.saturation, self.saturation)
+
+    def active_plant(self, t: Array, plant: AbstractPlant) -> AbstractPlant:
+        """The plant in force at time ``t``."""
+        if self.fault_plant is None:
+            return plant
+        after = t >= self.fault_time
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(after, b, a), plant, self.fault_plant)

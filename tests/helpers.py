@@ -1,0 +1,320 @@
+"""Shared pieces of the test suite: scenario builders, finite differences, and an
+independent NumPy/SciPy model of the paper's closed loop without the network.
+
+Everything "expected" in the suite comes from here or from SciPy, never from the code
+under test: the plant (27), the controller realisation of (30), ``Abar`` and ``br`` of
+(4) are written out by hand from PAPER.md.
+
+Compile-time budget: every distinct static configuration costs a JIT compile, so the
+tests reuse a few canonical configurations (``nominal_scenario``, ``adaptive_scenario``)
+and the jit-compiled :data:`build_jit`; ``nmp_jax.simulate`` is itself ``filter_jit``-ed
+and caches on the loop's static structure, so equal configurations share one compile
+across test modules of the same worker process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import numpy as np
+import scipy.integrate
+
+import nmp_jax as nj
+
+jax.config.update("jax_enable_x64", True)
+
+# --------------------------------------------------------------------------------------
+# The paper's numbers, written out by hand (PAPER.md sections 4 and 1)
+# --------------------------------------------------------------------------------------
+
+#: Abar and br of (4) for the example (PAPER.md section 4)
+ABAR = np.array([[-1.0, -1.0, 1.6], [2.0, 1.0, 0.0], [-1.0, 0.0, -2.6]])
+BR = np.array([-1.0, 0.0, 1.0])
+CY = np.array([1.0, 0.0, 0.0])
+#: error-dynamics matrices of (19)-(20): bbar = [bm; 0; 0], B = [0; I; 0]
+BBAR = np.array([1.0, 0.0, 0.0])
+BZ = np.array([0.0, 1.0, 0.0])
+CBAR = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+#: the controller (30) in form (3): -(s+1)/(s+2.6) = -1 + 1.6/(s+2.6)
+AC, BC, CC, DC = -2.6, 1.0, 1.6, -1.0
+
+TS = 0.01  # the default sample period
+X0 = np.array([0.3, -0.5, 0.8])  # a plant initial state that excites the nonlinearity
+SINE_AMPLITUDE, SINE_PERIOD = 1.0, 3.0
+
+
+def plant27(x: np.ndarray, u: float) -> np.ndarray:
+    """Right-hand side of the example plant (27), by hand."""
+    xi, z1, z2 = x
+    return np.array(
+        [
+            -2.0 * xi - 0.9 * z1 - 0.5 * z2 + u,
+            0.9 * z1 + 0.1 * z1 * z2**2 + 1.7 * xi,
+            -3.0 * z2 + z1 + xi,
+        ]
+    )
+
+
+def delta1_formula(x):
+    """Stated uncertainty Delta1 = 0.1 z1 - 0.5 z2 (PAPER.md section 4)."""
+    _, z1, z2 = x
+    return 0.1 * z1 - 0.5 * z2
+
+
+def delta2_formula(x):
+    """Stated uncertainty Delta2 = 0.1 z1 z2^2 - 0.1 z1 - 0.3 xi."""
+    xi, z1, z2 = x
+    return 0.1 * z1 * z2**2 - 0.1 * z1 - 0.3 * xi
+
+
+def sine_command(amplitude: float = SINE_AMPLITUDE, period: float = SINE_PERIOD):
+    """``yc(t) = A sin(2 pi t / P)`` in NumPy (independent of nmp_jax.Command)."""
+    return lambda t: amplitude * np.sin(2.0 * np.pi * t / period)
+
+
+def sigmoid(x, a=1.0):
+    return 1.0 / (1.0 + np.exp(-a * np.asarray(x)))
+
+
+# --------------------------------------------------------------------------------------
+# Scenario builders
+# --------------------------------------------------------------------------------------
+
+_SECTIONS = ("network", "observer", "compensator", "simulation", "plant", "command")
+_SIM_SHORTHANDS = ("t1", "solver", "substeps", "adaptive", "rtol", "atol", "save_every",
+                   "divergence_bound", "max_steps")  # fmt: skip
+
+
+def paper_scenario(**overrides) -> nj.Scenario:
+    """``nmp_jax.Scenario()`` (the paper's Section 5) with overrides.
+
+    Keys are :class:`nmp_jax.Scenario` fields; for the sections ``network``,
+    ``observer``, ``compensator``, ``simulation``, ``plant`` and ``command`` a *dict*
+    replaces only the named fields of the default. ``t1``, ``solver``, ``substeps`` ...
+    are shorthands for ``simulation={...}``.
+    """
+    base = nj.Scenario()
+    sim = {k: overrides.pop(k) for k in _SIM_SHORTHANDS if k in overrides}
+    if sim:
+        overrides["simulation"] = {**overrides.get("simulation", {}), **sim}
+    kwargs = {}
+    for name, value in overrides.items():
+        if name in _SECTIONS and isinstance(value, dict):
+            value = dataclasses.replace(getattr(base, name), **value)
+        kwargs[name] = value
+    return dataclasses.replace(base, **kwargs)
+
+
+#: ``nmp_jax.build`` compiled once per static configuration
+build_jit = eqx.filter_jit(nj.build)
+
+
+def simulate_scenario(scenario: nj.Scenario, *, network_enabled: bool | None = None) -> nj.Result:
+    """``simulate(build(scenario))``, with a jit-compiled build."""
+    loop = build_jit(scenario, network_enabled=network_enabled)
+    return nj.simulate(loop, scenario.simulation)
+
+
+NOMINAL_T1 = 4.0
+
+
+def nominal_scenario(*, compensator: bool = True, **overrides) -> nj.Scenario:
+    """The loop without the network: a smooth ODE (sine command, nonzero x0)."""
+    kw = dict(
+        command=nj.Command("sine", SINE_AMPLITUDE, SINE_PERIOD),
+        network={"enabled": False},
+        compensator={"enabled": compensator},
+        plant_x0=X0,
+        t1=NOMINAL_T1,
+    )
+    kw.update(overrides)
+    return paper_scenario(**kw)
+
+
+ADAPTIVE_T1 = 5.0
+#: nonzero initial output weights, so that u_NN (and every adaptive law) acts from t = 0
+ADAPTIVE_M0 = 0.5 * np.random.default_rng(2002).uniform(-1.0, 1.0, 11)
+
+
+def adaptive_scenario(**overrides) -> nj.Scenario:
+    """The paper's adaptive loop (square command, NN on, compensator on), 5 s."""
+    kw = dict(t1=ADAPTIVE_T1)
+    kw.update(overrides)
+    return paper_scenario(**kw)
+
+
+# --------------------------------------------------------------------------------------
+# Finite differences
+# --------------------------------------------------------------------------------------
+
+
+def central_fd(f: Callable, x, h) -> np.ndarray:
+    """Central finite-difference gradient (or Jacobian, for vector ``f``) of ``f`` at ``x``.
+
+    ``h`` is a scalar or an array of the shape of ``x`` (one step per entry). The result
+    has shape ``x.shape + f(x).shape``.
+    """
+    x = np.asarray(x, dtype=float)
+    h = np.broadcast_to(np.asarray(h, dtype=float), x.shape)
+    out = None
+    for idx in np.ndindex(x.shape):
+        e = np.zeros_like(x)
+        e[idx] = h[idx]
+        d = (np.asarray(f(x + e), float) - np.asarray(f(x - e), float)) / (2.0 * h[idx])
+        if out is None:
+            out = np.zeros(x.shape + d.shape)
+        out[idx] = d
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# An independent model of the nominal loop (no network)
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class NominalLoopODE:
+    """The paper's loop with ``u_NN = 0``, in NumPy.
+
+    Plant (27), controller (3) with ``Ac, bc, cc, dc`` of (30), reference model (4) with
+    the hand-written ``Abar``, ``br``; the compensator (24) and the observer matrices are
+    taken from a built loop (they are *designed* by the library; their design is tested
+    separately in test_compensator / test_linear).
+
+    State ``w = [plant (3), xc (1), x_l (3), E_hat (ne), x_dc (nd)]``.
+    """
+
+    command: Callable[[float], float]
+    obs_A: np.ndarray
+    obs_K: np.ndarray
+    obs_C: np.ndarray
+    A_dc: np.ndarray | None = None
+    B_dc: np.ndarray | None = None
+    c_dc: np.ndarray | None = None
+    d_dc: np.ndarray | None = None
+
+    @classmethod
+    def from_loop(cls, loop: nj.ClosedLoop, command: Callable[[float], float]) -> NominalLoopODE:
+        obs = loop.observer
+        kw = dict(command=command, obs_A=np.asarray(obs.A), obs_K=np.asarray(obs.K), obs_C=np.asarray(obs.C))
+        if loop.compensator is not None:
+            c = loop.compensator
+            kw.update(A_dc=np.asarray(c.A_dc), B_dc=np.asarray(c.B_dc), c_dc=np.asarray(c.c_dc), d_dc=np.asarray(c.d_dc))
+        return cls(**kw)
+
+    @property
+    def nd(self) -> int:
+        return 0 if self.A_dc is None else self.A_dc.shape[0]
+
+    @property
+    def ne(self) -> int:
+        return self.obs_A.shape[0]
+
+    def initial(self, plant_x0) -> np.ndarray:
+        w = np.zeros(3 + 1 + 3 + self.ne + self.nd)
+        w[:3] = plant_x0
+        return w
+
+    def unpack(self, w):
+        i = 0
+        parts = []
+        for n in (3, 1, 3, self.ne, self.nd):
+            parts.append(w[i : i + n])
+            i += n
+        return parts
+
+    def signals(self, t: float, w: np.ndarray) -> dict:
+        x, xc, xl, E_hat, xdc = self.unpack(w)
+        yc = self.command(t)
+        y, y_ref = x[0], CY @ xl
+        e = yc - y
+        u_ec = CC * xc[0] + DC * e
+        z = np.array([y_ref - y, xl[2] - xc[0]])
+        if self.nd:
+            u_dc = self.c_dc @ xdc + self.d_dc @ z
+            z_obs = np.concatenate([z, xdc])
+        else:
+            u_dc = 0.0
+            z_obs = z
+        u = u_ec - u_dc  # (12) and (23) with u_NN = 0
+        E = xl - np.array([x[0], x[1], xc[0]])  # (18)
+        if self.nd:
+            E = np.concatenate([E, xdc])
+        return dict(x=x.copy(), yc=yc, y=y, y_ref=y_ref, u=u, u_ec=u_ec, u_dc=u_dc, z=z, z_obs=z_obs, E=E, E_hat=E_hat)
+
+    def __call__(self, t: float, w: np.ndarray) -> np.ndarray:
+        x, xc, xl, E_hat, xdc = self.unpack(w)
+        s = self.signals(t, w)
+        parts = [
+            plant27(x, s["u"]),
+            np.array([AC * xc[0] + BC * (s["yc"] - s["y"])]),
+            ABAR @ xl + BR * s["yc"],
+            self.obs_A @ E_hat + self.obs_K @ (s["z_obs"] - self.obs_C @ E_hat),
+        ]
+        if self.nd:
+            parts.append(self.A_dc @ xdc + self.B_dc @ s["z"])
+        return np.concatenate(parts)
+
+    def solve(self, plant_x0, t_eval, *, rtol=1e-10, atol=1e-12, method="DOP853", events=None) -> dict:
+        """Integrate with ``scipy.integrate.solve_ivp``; signals at ``t_eval`` (arrays).
+
+        With ``events`` the solution object is returned as ``out["sol"]``.
+        """
+        t_eval = np.asarray(t_eval, float)
+        sol = scipy.integrate.solve_ivp(
+            self, (0.0, float(t_eval[-1])), self.initial(plant_x0), method=method,
+            t_eval=t_eval, rtol=rtol, atol=atol, events=events,
+        )  # fmt: skip
+        if events is not None:
+            return {"sol": sol}
+        assert sol.success, sol.message
+        rows = [self.signals(t, sol.y[:, i]) for i, t in enumerate(sol.t)]
+        return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+
+def reference_step_response(t, amplitude=1.0):
+    """Closed-form unit-step response of (1 - s)/(s^2 + 1.6 s + 1).
+
+    Poles -0.8 +/- 0.6j; y(0) = 0, y'(0+) = lim s^2 Y(s) = -1, so
+    y(t) = 1 - exp(-0.8 t) (cos 0.6 t + 3 sin 0.6 t).
+    """
+    t = np.asarray(t, float)
+    return amplitude * (1.0 - np.exp(-0.8 * t) * (np.cos(0.6 * t) + 3.0 * np.sin(0.6 * t)))
+
+
+def sorted_eigs(A) -> np.ndarray:
+    ev = np.linalg.eigvals(np.asarray(A, float))
+    return ev[np.lexsort((np.round(ev.imag, 9), np.round(ev.real, 9)))]
+
+
+def match_multisets(a, b) -> float:
+    """Largest distance in the best greedy matching of two complex multisets."""
+    a, b = list(np.asarray(a, complex)), list(np.asarray(b, complex))
+    assert len(a) == len(b)
+    worst = 0.0
+    for x in a:
+        j = int(np.argmin([abs(x - y) for y in b]))
+        worst = max(worst, abs(x - b[j]))
+        b.pop(j)
+    return worst
+
+
+def loop_state(loop: nj.ClosedLoop, **parts) -> nj.LoopState:
+    """``loop.initial_state()`` with some parts replaced (arrays)."""
+    x = loop.initial_state()
+    for name, value in parts.items():
+        x = eqx.tree_at(lambda s: getattr(s, name), x, jax.numpy.asarray(value, float))
+    return x
+
+
+def central_fd_richardson(f: Callable, x, h) -> np.ndarray:
+    """Central differences with one Richardson step: ``(4 D(h/2) - D(h)) / 3``.
+
+    Truncation error O(h^4), so ``h`` can be large enough to keep round-off small.
+    """
+    d1 = central_fd(f, x, h)
+    d2 = central_fd(f, x, np.asarray(h, float) / 2)
+    return (4.0 * d2 - d1) / 3.0

@@ -1,0 +1,177 @@
+"""nmp_jax._linear: realisations, Lyapunov/Sylvester/Riccati solves, pole placement.
+
+Independent sources: scipy.signal (ss2tf, freqresp by hand), scipy.linalg
+(solve_continuous_lyapunov, solve_sylvester, solve_continuous_are), numpy eig.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.signal
+
+import nmp_jax as nj
+from helpers import match_multisets
+
+
+def _stable(rng, n, margin=0.5):
+    """A random Hurwitz matrix (shifted so that max Re eig = -margin)."""
+    A = rng.standard_normal((n, n))
+    return A - (np.max(np.linalg.eigvals(A).real) + margin) * np.eye(n)
+
+
+def _spd(rng, n):
+    X = rng.standard_normal((n, n))
+    return X @ X.T + n * np.eye(n)
+
+
+# -- transfer_function_to_ss ---------------------------------------------------------
+
+
+def test_paper_controller_realisation():
+    # -(s+1)/(s+2.6) = -1 + 1.6/(s+2.6): Ac=-2.6, bc=1, cc=1.6, dc=-1 (PAPER.md section 4)
+    A, b, c, d = nj.transfer_function_to_ss([-1.0, -1.0], [1.0, 2.6])
+    np.testing.assert_allclose(np.asarray(A), [[-2.6]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(b), [1.0], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(c), [1.6], rtol=0, atol=1e-15)
+    assert float(d) == pytest.approx(-1.0, abs=1e-15)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("n,nnum", [(1, 1), (2, 3), (3, 2), (4, 5), (3, 1)])
+def test_tf_to_ss_matches_scipy_round_trip(seed, n, nnum):
+    rng = np.random.default_rng(100 * seed + 10 * n + nnum)
+    den = rng.standard_normal(n + 1)
+    den[0] = rng.uniform(0.5, 2.0) * rng.choice([-1, 1])  # non-monic leading coefficient
+    num = rng.standard_normal(nnum)
+    A, b, c, d = (np.asarray(m, float) for m in nj.transfer_function_to_ss(num, den))
+    assert A.shape == (n, n) and b.shape == (n,) and c.shape == (n,)
+    # scipy's round trip: ss2tf of our realisation is num/den, normalised by den[0]
+    num2, den2 = scipy.signal.ss2tf(A, b[:, None], c[None, :], np.atleast_2d(d))
+    num_ref = np.concatenate([np.zeros(n + 1 - nnum), num]) / den[0]
+    np.testing.assert_allclose(den2, den / den[0], rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(num2[0], num_ref, rtol=1e-9, atol=1e-10)
+    # frequency response c^T (jw - A)^-1 b + d against num(jw)/den(jw)
+    for w in (0.0, 0.3, 1.0, 7.0):
+        s = 1j * w
+        if abs(np.polyval(den, s)) < 1e-6:
+            continue
+        G = c @ np.linalg.solve(s * np.eye(n) - A, b) + d
+        np.testing.assert_allclose(G, np.polyval(num, s) / np.polyval(den, s), rtol=1e-9)
+
+
+def test_tf_to_ss_static_gain_and_improper():
+    A, b, c, d = nj.transfer_function_to_ss([3.0], [4.0])
+    assert np.asarray(A).shape == (0, 0)
+    assert float(d) == pytest.approx(0.75, rel=1e-15)
+    with pytest.raises(ValueError, match="improper"):
+        nj.transfer_function_to_ss([1.0, 2.0, 3.0], [1.0, 1.0])
+
+
+# -- Lyapunov / Sylvester --------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 3, 6])
+def test_solve_lyapunov_vs_scipy(n):
+    rng = np.random.default_rng(n)
+    A, Q = _stable(rng, n), _spd(rng, n)
+    P = np.asarray(nj.solve_lyapunov(jnp.asarray(A), jnp.asarray(Q)))
+    # scipy solves A X + X A^H = Q; ours is A^T P + P A = -Q
+    P_ref = scipy.linalg.solve_continuous_lyapunov(A.T, -Q)
+    np.testing.assert_allclose(P, P_ref, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(A.T @ P + P @ A, -Q, atol=1e-9 * np.abs(Q).max())
+    assert np.min(np.linalg.eigvalsh(P)) > 0  # Hurwitz A, Q > 0  =>  P > 0
+
+
+def test_paper_P_is_positive_definite_and_solves_lyapunov():
+    from helpers import ABAR
+
+    P = np.asarray(nj.solve_lyapunov(jnp.asarray(ABAR), jnp.eye(3)))
+    np.testing.assert_allclose(P, scipy.linalg.solve_continuous_lyapunov(ABAR.T, -np.eye(3)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("n,m", [(2, 3), (4, 1), (3, 3)])
+def test_solve_sylvester_vs_scipy(n, m):
+    rng = np.random.default_rng(7 * n + m)
+    A, B, C = _stable(rng, n), _stable(rng, m), rng.standard_normal((n, m))
+    X = np.asarray(nj.solve_sylvester(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C)))
+    np.testing.assert_allclose(X, scipy.linalg.solve_sylvester(A, B, C), rtol=1e-9, atol=1e-12)
+
+
+# -- Riccati: LQR and Kalman -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("n,m", [(2, 1), (3, 1), (5, 2)])
+def test_lqr_vs_scipy_care(n, m):
+    rng = np.random.default_rng(11 * n + m)
+    A, B = _stable(rng, n, margin=0.2), rng.standard_normal((n, m))
+    Q, R = _spd(rng, n), _spd(rng, m)
+    K = np.asarray(nj.lqr(jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)))
+    X = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    np.testing.assert_allclose(K, np.linalg.solve(R, B.T @ X), rtol=1e-9, atol=1e-11)
+    assert np.all(np.linalg.eigvals(A - B @ K).real < 0)
+
+
+@pytest.mark.parametrize("n,p", [(3, 1), (3, 2), (4, 3)])
+def test_kalman_gain_is_dual_of_care(n, p):
+    rng = np.random.default_rng(13 * n + p)
+    A, C = _stable(rng, n, margin=0.2), rng.standard_normal((p, n))
+    W, V = _spd(rng, n), _spd(rng, p)
+    L = np.asarray(nj.kalman_gain(jnp.asarray(A), jnp.asarray(C), jnp.asarray(W), jnp.asarray(V)))
+    Y = scipy.linalg.solve_continuous_are(A.T, C.T, W, V)  # filter Riccati equation
+    np.testing.assert_allclose(L, Y @ C.T @ np.linalg.inv(V), rtol=1e-9, atol=1e-11)
+    assert np.all(np.linalg.eigvals(A - L @ C).real < 0)
+
+
+# -- pole placement, Hurwitz test ------------------------------------------------------
+
+
+@pytest.mark.parametrize("speed", [3.0, 2.0, 0.5])
+@pytest.mark.parametrize("seed,n,p", [(0, 3, 1), (1, 3, 2), (2, 5, 2), (3, 6, 5)])
+def test_observer_gain_scaled_poles(seed, n, p, speed):
+    rng = np.random.default_rng(seed)
+    A, C = _stable(rng, n, margin=0.3), rng.standard_normal((p, n))
+    K = np.asarray(nj.observer_gain_scaled_poles(jnp.asarray(A), jnp.asarray(C), speed))
+    assert K.shape == (n, p)
+    err = match_multisets(np.linalg.eigvals(A - K @ C), speed * np.linalg.eigvals(A))
+    assert err < 1e-7 * max(1.0, speed * np.abs(np.linalg.eigvals(A)).max())
+
+
+def test_observer_gain_on_paper_abar():
+    from helpers import ABAR, CBAR
+
+    K = np.asarray(nj.observer_gain_scaled_poles(jnp.asarray(ABAR), jnp.asarray(CBAR), 3.0))
+    expected = 3.0 * np.array([-0.8 + 0.6j, -0.8 - 0.6j, -1.0])
+    assert match_multisets(np.linalg.eigvals(ABAR - K @ CBAR), expected) < 1e-9
+
+
+@pytest.mark.parametrize(
+    "A,expected",
+    [
+        ([[-1.0, 0.0], [0.0, -2.0]], True),
+        ([[-1.0, 100.0], [0.0, -1.0]], True),  # non-normal, still Hurwitz
+        ([[-0.8, 0.6], [-0.6, -0.8]], True),
+        ([[1.0, 0.0], [0.0, -2.0]], False),
+        ([[0.5, 0.0], [0.0, -0.5]], False),  # l_i + l_j = 0: singular Lyapunov operator
+        ([[0.0, 1.0], [-1.0, 0.0]], False),  # marginal: +/- j
+        ([[0.0, 0.0], [0.0, -1.0]], False),  # marginal: 0
+        ([[0.5, 1.0], [-1.0, -0.5]], False),  # eigenvalues on the imaginary axis
+        ([[1e-6, 0.0], [0.0, -1.0]], False),
+        ([[-1e-6, 0.0], [0.0, -1.0]], True),
+    ],
+)
+def test_is_hurwitz_known_matrices(A, expected):
+    A = np.asarray(A)
+    # the independent truth for the strict cases
+    if expected:
+        assert np.all(np.linalg.eigvals(A).real < 0)
+    assert bool(nj.is_hurwitz(jnp.asarray(A))) is expected
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_is_hurwitz_random(seed):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((4, 4))
+    assert bool(nj.is_hurwitz(jnp.asarray(A))) == bool(np.all(np.linalg.eigvals(A).real < 0))
