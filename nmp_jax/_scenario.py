@@ -23,6 +23,7 @@ from ._closed_loop import ClosedLoop, assemble
 from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
+from ._disturbance import Disturbance
 from ._fields import numeric
 from ._linear import eigenvalues
 from ._network import AdaptiveElement, initial_weights
@@ -88,6 +89,25 @@ class CompensatorConfig(eqx.Module):
     d: Array | None = None
 
 
+class DisturbanceConfig(eqx.Module):
+    """``[disturbance]``: measurement noise, input disturbance, actuator saturation."""
+
+    noise_std: Array | None = None
+    noise_seed: Array = eqx.field(default=0, converter=_int_array)
+    input_constant: Array = numeric(0.0)
+    input_step: Array = numeric(0.0)
+    input_step_time: Array = numeric(float("inf"))
+    saturation: Array = numeric(float("inf"))
+
+
+class FaultConfig(eqx.Module):
+    """``[fault]``: from ``time`` on, plant coefficient ``coefficient`` equals ``value``."""
+
+    coefficient: str | None = eqx.field(default=None, static=True)
+    value: Array = numeric(0.0)
+    time: Array = numeric(float("inf"))
+
+
 def _paper_model() -> DesignModel:
     # (28): xi_l' = -2 xi_l - z_l + u, z_l' = z_l + 2 xi_l
     return DesignModel(F0=[[1.0]], g0=[2.0], h0=[-1.0], a=[-2.0], b=1.0)
@@ -115,6 +135,8 @@ class Scenario(eqx.Module):
         Sections of the same names.
     Q
         Right-hand side of the Lyapunov equation for ``P`` (``None``: identity).
+    disturbance, fault
+        Noise, input disturbance, saturation; a step change of a plant coefficient.
     simulation
         Horizon and solver.
     sample_period
@@ -131,6 +153,8 @@ class Scenario(eqx.Module):
     observer: ObserverConfig = eqx.field(default_factory=ObserverConfig)
     compensator: CompensatorConfig = eqx.field(default_factory=CompensatorConfig)
     Q: Array | None = None
+    disturbance: DisturbanceConfig = eqx.field(default_factory=DisturbanceConfig)
+    fault: FaultConfig = eqx.field(default_factory=FaultConfig)
     simulation: SimulationConfig = eqx.field(default_factory=SimulationConfig)
     sample_period: float = eqx.field(default=0.01, static=True)
     plant_x0: Array | None = None
@@ -167,6 +191,23 @@ def _compensator(scenario: Scenario) -> Compensator | None:
     lqr_Q = jnp.eye(n) if cfg.lqr_Q is None else jnp.asarray(cfg.lqr_Q, float)
     return design_compensator(
         ref.Abar, ref.bbar, ref.Cbar, lqr_Q=lqr_Q, lqr_R=cfg.lqr_R, ltr_q=cfg.ltr_q
+    )
+
+
+def _disturbance(scenario: Scenario) -> Disturbance:
+    d, f = scenario.disturbance, scenario.fault
+    fault_plant = None
+    if f.coefficient is not None:
+        fault_plant = eqx.tree_at(lambda p: getattr(p, f.coefficient), scenario.plant, f.value)
+    return Disturbance(
+        noise_std=d.noise_std,
+        noise_key=jax.random.PRNGKey(d.noise_seed),
+        input_constant=d.input_constant,
+        input_step=d.input_step,
+        input_step_time=d.input_step_time,
+        saturation=d.saturation,
+        fault_plant=fault_plant,
+        fault_time=f.time,
     )
 
 
@@ -215,6 +256,7 @@ def build(scenario: Scenario, *, network_enabled: bool | None = None, checks: bo
         Q=scenario.Q,
         compensator=_compensator(scenario),
         plant_x0=scenario.plant_x0,
+        disturbance=_disturbance(scenario),
         checks=checks,
     )
 
@@ -261,6 +303,11 @@ SCHEMA: dict[str, dict[str, str]] = {
         "enabled": _BOOL, "lqr_R": _FLOAT, "ltr_q": _FLOAT, "lqr_Q": _MATRIX,
         "A": _MATRIX, "B": _MATRIX, "c": _VECTOR, "d": _VECTOR,
     },
+    "disturbance": {
+        "noise_std": _FLOAT, "noise_seed": _INT, "input_constant": _FLOAT,
+        "input_step": _FLOAT, "input_step_time": _FLOAT, "saturation": _FLOAT,
+    },
+    "fault": {"coefficient": _STR, "value": _FLOAT, "time": _FLOAT},
 }  # fmt: skip
 
 
@@ -328,7 +375,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         s: {k: _typed(f"{s}.{k}", SCHEMA[s][k], x) for k, x in data.get(s, {}).items()}
         for s in SCHEMA
     }
-    sim, cmd, pl, md, ct, net, obs, lya, cmp = (v[s] for s in SCHEMA)
+    sim, cmd, pl, md, ct, net, obs, lya, cmp, dist, flt = (v[s] for s in SCHEMA)
 
     # -- simulation
     for k in ("t1", "sample_period", "rtol", "atol", "divergence_bound"):
@@ -446,6 +493,18 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
             _require(f"compensator.{k}", cmp[k] > 0, f"must be > 0, got {cmp[k]}")
     compensator = CompensatorConfig(**cmp)
 
+    # -- disturbance and fault
+    if "noise_std" in dist:
+        _require("disturbance.noise_std", dist["noise_std"] >= 0, f"must be >= 0, got {dist['noise_std']}")
+    if "saturation" in dist:
+        _require("disturbance.saturation", dist["saturation"] > 0, f"must be > 0, got {dist['saturation']}")
+    disturbance = DisturbanceConfig(**dist)
+    if "coefficient" in flt:
+        _require("fault.coefficient", flt["coefficient"] in _PLANT_COEFFS, f"must be one of the plant coefficients {_PLANT_COEFFS}, got {flt['coefficient']!r}")
+    else:
+        _require("fault", not flt, "a fault needs `coefficient`")
+    fault = FaultConfig(**flt)
+
     scenario = Scenario(
         plant=plant,
         model=model,
@@ -455,6 +514,8 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         observer=observer,
         compensator=compensator,
         Q=lya.get("Q"),
+        disturbance=disturbance,
+        fault=fault,
         simulation=simulation,
         sample_period=Ts,
         plant_x0=x0,
@@ -584,6 +645,16 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
         "observer": {"variant": s.observer.variant, "speed": num(s.observer.speed)},
         "compensator": {"enabled": s.compensator.enabled, "lqr_R": num(s.compensator.lqr_R), "ltr_q": num(s.compensator.ltr_q)},
     }
+    d = s.disturbance
+    out["disturbance"] = {
+        "noise_seed": int(d.noise_seed), "input_constant": num(d.input_constant),
+        "input_step": num(d.input_step), "input_step_time": num(d.input_step_time),
+        "saturation": num(d.saturation),
+    }  # fmt: skip
+    if d.noise_std is not None:
+        out["disturbance"]["noise_std"] = num(d.noise_std)
+    if s.fault.coefficient is not None:
+        out["fault"] = {"coefficient": s.fault.coefficient, "value": num(s.fault.value), "time": num(s.fault.time)}
     if s.observer.K is not None:
         out["observer"]["K"] = num(s.observer.K)
     if s.Q is not None:
@@ -592,6 +663,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
         if getattr(s.compensator, k) is not None:
             out["compensator"][k] = num(getattr(s.compensator, k))
     return out
+
+
+def _drop_infinite(table: dict[str, Any]) -> dict[str, Any]:
+    # inf means "never" / "no limit": the default, and not a TOML value we accept
+    return {k: v for k, v in table.items() if not (isinstance(v, float) and math.isinf(v))}
 
 
 def _toml_value(v: Any) -> str:
@@ -613,6 +689,6 @@ def scenario_to_toml(scenario: Scenario) -> str:
     lines = []
     for section, table in scenario_to_dict(scenario).items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in _drop_infinite(table).items()]
         lines.append("")
     return "\n".join(lines)

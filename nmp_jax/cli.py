@@ -1,4 +1,4 @@
-"""Command line: ``nmp-jax simulate | reproduce``.
+"""Command line: ``nmp-jax simulate | reproduce | sweep``.
 
 Errors in the input are printed as one line naming the key, with exit status 2; no
 traceback.
@@ -133,6 +133,52 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def _default_traces(K: int, most: int = 100) -> int:
+    """The largest divisor of the sample count K not above ``most``."""
+    return max(d for d in range(1, most + 1) if K % d == 0)
+
+
+def cmd_sweep(args) -> int:
+    from nmp_jax import plots
+    from nmp_jax._sweep import default_perturbations, load_sweep_file, sweep
+
+    scenario = _load(args.config)
+    settings: dict = {}
+    if args.sweep:
+        perturbations, settings = load_sweep_file(args.sweep)
+    else:
+        perturbations = default_perturbations(scenario)
+    n = args.n if args.n is not None else settings.get("n", 1000)
+    seed = args.seed if args.seed is not None else settings.get("seed", 0)
+    chunk = args.chunk_size if args.chunk_size is not None else settings.get("chunk_size", 256)
+    K = scenario.simulation.num_samples(scenario.sample_period)
+    traces = settings.get("traces", _default_traces(K))
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    result = sweep(
+        scenario, perturbations, n, seed, chunk_size=chunk, out=out, resume=not args.no_resume,
+        traces=traces, progress=not args.no_progress,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    runs = result.runs
+    plots.sweep_envelope(runs).savefig(out / "envelope.png", dpi=120)
+    plots.sweep_histogram(runs).savefig(out / "histogram.png", dpi=120)
+    written = ["summary.json", "runs.npz", "envelope.png", "histogram.png"]
+    if len(result.plan.grids) == 2:
+        plots.sweep_map(runs, result.plan.grids).savefig(out / "map_bounded.png", dpi=120)
+        plots.sweep_map(runs, result.plan.grids, quantity="median_rms").savefig(out / "map_rms.png", dpi=120)
+        written += ["map_bounded.png", "map_rms.png"]
+    s = result.summary
+    for loop in ("nn", "nominal"):
+        ci = s[loop]["bounded_rate_ci95"]
+        print(
+            f"{loop:8s}: bounded {s[loop]['bounded']}/{s['total_runs']} "
+            f"(95% CI {ci[0]:.3f}-{ci[1]:.3f}), median RMS {s[loop]['rms_error']['q50']}"
+        )
+    print(f"{s['total_runs']} paired runs in {wall:.1f} s; wrote {', '.join(str(out / w) for w in written)}")
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nmp-jax",
@@ -149,6 +195,17 @@ def make_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output folder")
     r.add_argument("--config", help="scenario TOML (default: the paper's example)")
     r.set_defaults(func=cmd_reproduce)
+    w = sub.add_parser("sweep", help="paired Monte Carlo robustness sweep (NN vs nominal)")
+    w.add_argument("--config", help="scenario TOML (default: the paper's example)")
+    w.add_argument("--sweep", help="sweep TOML with [[perturbation]] tables (default: "
+                   "+/-20 %% uniform on every plant coefficient, amplitude U[0.5, 2.0])")
+    w.add_argument("--n", type=int, help="draws (per grid point, with grids); default 1000")
+    w.add_argument("--out", required=True, help="output folder (chunks, summary.json, runs.npz, plots)")
+    w.add_argument("--seed", type=int, help="seed of the draws (default 0)")
+    w.add_argument("--chunk-size", type=int, help="runs per vmapped chunk (default 256)")
+    w.add_argument("--no-resume", action="store_true", help="discard finished chunks in --out")
+    w.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w.set_defaults(func=cmd_sweep)
     return p
 
 

@@ -6,7 +6,7 @@ so importing :mod:`nmp_jax` never needs it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -129,3 +129,109 @@ def observer_comparison(runs: Mapping[str, Result], *, t_max: float | None = Non
             a.set_xlim(0, t_max)
     fig.tight_layout()
     return fig
+
+
+# -- sweeps ------------------------------------------------------------------------------
+
+
+def sweep_envelope(runs: Mapping[str, np.ndarray], *, title: str = "Sweep envelope of y"):
+    """Median and 5-95 % band of ``y`` over time, NN vs nominal, against ``y_ref``.
+
+    Parameters
+    ----------
+    runs
+        ``SweepResult.runs`` of a sweep run with ``traces``. Diverged runs are left
+        out of the band from their divergence on (their samples are NaN).
+    title
+        Figure title.
+    """
+    plt = _plt()
+    if "trace_t" not in runs:
+        raise ValueError("the sweep has no traces; run it with `traces` set")
+    t = runs["trace_t"][0]
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, np.nanmedian(runs["trace_y_ref"], axis=0), "k--", lw=1.5, label="$y_m$ (median)")
+    for key, label, color in (("trace_y_nominal", "nominal", "C0"), ("trace_y_nn", "with NN", "C1")):
+        y = runs[key]
+        with np.errstate(all="ignore"):
+            lo, med, hi = (np.nanpercentile(y, q, axis=0) for q in (5, 50, 95))
+        ax.fill_between(t, lo, hi, color=color, alpha=0.25, lw=0, label=f"{label} 5-95 %")
+        ax.plot(t, med, color=color, lw=1.2, label=f"{label} median")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("y")
+    ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def sweep_histogram(runs: Mapping[str, np.ndarray], *, bins: int = 40):
+    """Histograms of the RMS tracking error of the bounded runs, NN vs nominal."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    data = {}
+    for loop, label in (("nominal", "nominal"), ("nn", "with NN")):
+        ok = runs[f"{loop}_status"] == 0
+        data[label] = (runs[f"{loop}_rms_error"][ok], int(ok.sum()))
+    allv = np.concatenate([v for v, _ in data.values()]) if data else np.zeros(0)
+    edges = np.histogram_bin_edges(allv if allv.size else np.zeros(1), bins=bins)
+    for label, (v, nb) in data.items():
+        ax.hist(v, bins=edges, alpha=0.5, label=f"{label} ({nb} bounded of {len(runs['index'])})")
+    ax.set_xlabel("RMS of $y_m - y$")
+    ax.set_ylabel("runs")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def sweep_map(runs: Mapping[str, np.ndarray], grid: Sequence, *, quantity: str = "bounded_rate"):
+    """Heatmaps over a 2-D grid: where each loop holds (bounded rate or median RMS).
+
+    Parameters
+    ----------
+    runs
+        ``SweepResult.runs``.
+    grid
+        ``SweepResult.plan.grids``: two ``(path, values)`` pairs.
+    quantity
+        ``"bounded_rate"`` or ``"median_rms"``.
+    """
+    plt = _plt()
+    if len(grid) != 2:
+        raise ValueError(f"a map needs a 2-D grid, this sweep has {len(grid)} grid axes")
+    (pa, va), (pb, vb) = grid
+    na, nb = len(va), len(vb)
+    per_point = len(runs["index"]) // (na * nb)
+    point = (runs["index"] // per_point)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, (loop, label) in zip(axes, (("nominal", "nominal"), ("nn", "with NN"))):
+        Z = np.full((na, nb), np.nan)
+        for ia in range(na):
+            for ib in range(nb):
+                sel = point == ia * nb + ib
+                ok = runs[f"{loop}_status"][sel] == 0
+                if quantity == "bounded_rate":
+                    Z[ia, ib] = ok.mean() if sel.any() else np.nan
+                else:
+                    v = runs[f"{loop}_rms_error"][sel][ok]
+                    Z[ia, ib] = np.median(v) if v.size else np.nan
+        im = ax.pcolormesh(_edges(vb), _edges(va), Z, shading="flat",
+                           vmin=0 if quantity == "bounded_rate" else None,
+                           vmax=1 if quantity == "bounded_rate" else None,
+                           cmap="RdYlGn" if quantity == "bounded_rate" else "viridis_r")  # fmt: skip
+        ax.set_title(f"{label}: {quantity.replace('_', ' ')}")
+        ax.set_xlabel(pb)
+        fig.colorbar(im, ax=ax)
+    axes[0].set_ylabel(pa)
+    fig.tight_layout()
+    return fig
+
+
+def _edges(v) -> np.ndarray:
+    v = np.asarray(v, float)
+    if v.size == 1:
+        return np.array([v[0] - 0.5, v[0] + 0.5])
+    mid = 0.5 * (v[1:] + v[:-1])
+    return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])

@@ -1,0 +1,549 @@
+"""Monte Carlo robustness sweeps: perturbed scenarios, each run with the NN and, paired on
+the same draw, with the nominal (linear) controller alone.
+
+Runs are drawn by run index (``fold_in(key, index)``), so the results do not depend on
+the chunk size, the number of devices, or on a resume. Each chunk is one ``vmap`` of
+the paired simulation, sharded over all JAX devices, and returns per-run metrics only
+(and, on request, down-sampled traces); so memory is bounded in ``n``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._metrics import run_metrics
+from ._scenario import Scenario, ScenarioError, build, scenario_to_toml
+from ._simulate import SimulationConfig, Status, simulate
+
+PerturbationKind = Literal["uniform", "normal", "grid", "structural"]
+KINDS = ("uniform", "normal", "grid", "structural")
+# static settings that a sweep may vary by compiling one variant per value
+STRUCTURAL = (
+    "network.hidden",
+    "network.window",
+    "network.delay",
+    "compensator.enabled",
+    "observer.variant",
+)
+METRICS = ("status", "t_diverged", "rms_error", "max_error", "max_u", "max_u_nn", "norm_M", "norm_N")
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+    """One perturbed setting of a scenario.
+
+    Parameters
+    ----------
+    path
+        Dotted path of a numeric leaf (``"plant.z1_z1"``, ``"command.amplitude"``,
+        ``"network.F"``, ``"network.init_scale"``, ...), or ``"plant.*"`` for every
+        plant coefficient; for ``structural``, one of :data:`STRUCTURAL`.
+    kind
+        ``"uniform"``: ``U(low, high)``, or with ``relative`` the nominal value times
+        ``1 + U(-relative, relative)``. ``"normal"``: ``N(mean, std)`` (``mean``
+        defaults to the nominal value; ``relative`` gives ``std = relative |nominal|``).
+        ``"grid"``: each value of ``values``; several grids form their Cartesian product
+        (a 2-D grid gives a map). ``"structural"``: one compiled variant per value.
+    low, high, relative, mean, std, values
+        The draw's parameters, as above.
+    """
+
+    path: str
+    kind: PerturbationKind = "uniform"
+    low: float | None = None
+    high: float | None = None
+    relative: float | None = None
+    mean: float | None = None
+    std: float | None = None
+    values: tuple | None = None
+
+    def __post_init__(self):
+        key = f"perturbation {self.path!r}"
+        if self.kind not in KINDS:
+            raise ScenarioError(key, f"kind must be one of {KINDS}, got {self.kind!r}")
+        if self.kind == "uniform":
+            if self.relative is None and (self.low is None or self.high is None):
+                raise ScenarioError(key, "uniform needs low and high, or relative")
+            if self.relative is None and not self.low <= self.high:
+                raise ScenarioError(key, f"uniform needs low <= high, got {self.low} > {self.high}")
+            if self.relative is not None and self.relative < 0:
+                raise ScenarioError(key, "relative must be >= 0")
+        if self.kind == "normal" and self.std is None and self.relative is None:
+            raise ScenarioError(key, "normal needs std, or relative")
+        if self.kind in ("grid", "structural"):
+            if not self.values:
+                raise ScenarioError(key, f"{self.kind} needs a non-empty list of values")
+            object.__setattr__(self, "values", tuple(self.values))
+        if self.kind == "structural" and self.path not in STRUCTURAL:
+            raise ScenarioError(key, f"structural paths are {STRUCTURAL}")
+        if self.kind != "structural" and self.path in STRUCTURAL:
+            raise ScenarioError(key, f"{self.path} is structural: use kind = 'structural'")
+
+
+def default_perturbations(scenario: Scenario) -> list[Perturbation]:
+    """+/-20 % uniform on every plant coefficient, command amplitude ``U[0.5, 2.0]``."""
+    del scenario
+    return [
+        Perturbation("plant.*", "uniform", relative=0.2),
+        Perturbation("command.amplitude", "uniform", low=0.5, high=2.0),
+    ]
+
+
+# -- paths into a scenario ---------------------------------------------------------------
+
+
+def _get(tree: Any, path: str) -> Any:
+    for part in path.split("."):
+        if not hasattr(tree, part):
+            raise ScenarioError(path, f"no such setting ({part!r} not found)")
+        tree = getattr(tree, part)
+    return tree
+
+
+def _numeric_paths(scenario: Scenario, path: str) -> list[str]:
+    if path.endswith(".*"):
+        base = path[:-2]
+        obj = _get(scenario, base)
+        return [
+            f"{base}.{f.name}"
+            for f in dataclasses.fields(obj)
+            if not f.metadata.get("static", False) and eqx.is_array(getattr(obj, f.name))
+            and jnp.ndim(getattr(obj, f.name)) == 0
+        ]
+    leaf = _get(scenario, path)
+    if not eqx.is_array(leaf):
+        raise ScenarioError(
+            path, "is not a numeric setting of this scenario (None or static); set it in the scenario first"
+        )
+    return [path]
+
+
+def _set(scenario: Scenario, path: str, value: Any) -> Scenario:
+    parts = path.split(".")
+    return eqx.tree_at(lambda s: _get(s, ".".join(parts)), scenario, value, is_leaf=lambda x: x is None)
+
+
+def _replace_static(scenario: Scenario, path: str, value: Any) -> Scenario:
+    section, name = path.split(".")
+    sub = getattr(scenario, section)
+    return dataclasses.replace(scenario, **{section: dataclasses.replace(sub, **{name: value})})
+
+
+# -- the plan: which runs, which draws ------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepPlan:
+    """The fully resolved sweep: numeric draws, grid, structural variants, sizes."""
+
+    draws: tuple[tuple[str, Perturbation], ...]  # (resolved path, perturbation)
+    grids: tuple[tuple[str, tuple[float, ...]], ...]
+    variants: tuple[dict[str, Any], ...]
+    n: int  # draws per grid point and variant
+
+    @property
+    def grid_points(self) -> int:
+        return math.prod(len(v) for _, v in self.grids) if self.grids else 1
+
+    @property
+    def runs_per_variant(self) -> int:
+        return self.n * self.grid_points
+
+    @property
+    def total_runs(self) -> int:
+        return self.runs_per_variant * len(self.variants)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return tuple(p for p, _ in self.draws) + tuple(p for p, _ in self.grids)
+
+
+def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
+    """Resolve paths (``plant.*``), grids and structural variants."""
+    if n < 1:
+        raise ScenarioError("n", f"must be >= 1, got {n}")
+    draws, grids, structural = [], [], []
+    for p in perturbations:
+        if p.kind == "structural":
+            structural.append(p)
+        elif p.kind == "grid":
+            (path,) = _numeric_paths(scenario, p.path) if not p.path.endswith("*") else [None]
+            if path is None:
+                raise ScenarioError(p.path, "a grid needs one setting, not a wildcard")
+            grids.append((path, tuple(float(v) for v in p.values)))
+        else:
+            draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
+    names = [d for d, _ in draws] + [g for g, _ in grids]
+    dup = {x for x in names if names.count(x) > 1}
+    if dup:
+        raise ScenarioError(f"perturbation {sorted(dup)[0]!r}", "is perturbed twice")
+    combos = itertools.product(*[[(p.path, v) for v in p.values] for p in structural])
+    variants = tuple(dict(c) for c in combos) or ({},)
+    return SweepPlan(tuple(draws), tuple(grids), variants, n)
+
+
+def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
+    dtype = jnp.result_type(nominal)
+    if jnp.issubdtype(dtype, jnp.integer):
+        # integer settings (seeds): uniform integers in [low, high]
+        if p.kind != "uniform" or p.relative is not None:
+            raise ScenarioError(p.path, "an integer setting takes kind = 'uniform' with low and high")
+        return jax.random.randint(key, (), int(p.low), int(p.high) + 1, dtype)
+    if p.kind == "uniform":
+        u = jax.random.uniform(key, (), dtype)
+        if p.relative is not None:
+            return nominal * (1 + p.relative * (2 * u - 1))
+        return p.low + (p.high - p.low) * u
+    mean = nominal if p.mean is None else p.mean
+    std = p.std if p.std is not None else p.relative * jnp.abs(nominal)
+    return mean + std * jax.random.normal(key, (), dtype)
+
+
+def perturbed(
+    scenario: Scenario, plan: SweepPlan, index: jax.Array, key: jax.Array
+) -> tuple[Scenario, jax.Array]:
+    """The scenario of run ``index`` (within a variant) and its drawn parameters.
+
+    Traceable. Run ``index`` sits at grid point ``index // n`` (row-major over the
+    grids); its random draws use ``fold_in(fold_in(key, index), i)`` for the i-th
+    perturbed setting, so they do not depend on chunking or devices.
+    """
+    run_key = jax.random.fold_in(key, index)
+    values = []
+    for i, (path, p) in enumerate(plan.draws):
+        v = _draw(jnp.asarray(_get(scenario, path)), p, jax.random.fold_in(run_key, i))
+        scenario = _set(scenario, path, v)
+        values.append(jnp.asarray(v, float))
+    sizes = [len(grid) for _, grid in plan.grids]
+    strides = [math.prod(sizes[i + 1 :]) for i in range(len(sizes))]
+    g = index // plan.n
+    for (path, grid), stride in zip(plan.grids, strides):
+        v = jnp.asarray(grid, dtype=float)[(g // stride) % len(grid)]
+        scenario = _set(scenario, path, v.astype(jnp.result_type(_get(scenario, path))))
+        values.append(v)
+    # a fresh noise realisation per run (used only if the scenario has noise)
+    noise_key = jax.random.fold_in(run_key, len(plan.draws))
+    seed = jax.random.randint(noise_key, (), 0, 2**31 - 1, jnp.int32)
+    scenario = _set(scenario, "disturbance.noise_seed", seed)
+    params = jnp.stack(values) if values else jnp.zeros((0,))
+    return scenario, params
+
+
+def nominal_scenario(scenario: Scenario) -> Scenario:
+    """The nominal loop of a scenario: the linear controller alone (no NN, no
+    Section 4 compensator)."""
+    return dataclasses.replace(
+        scenario,
+        network=dataclasses.replace(scenario.network, enabled=False),
+        compensator=dataclasses.replace(scenario.compensator, enabled=False),
+    )
+
+
+def _trace_config(config: SimulationConfig, sample_period: float, traces: int | None) -> SimulationConfig:
+    if not traces:
+        # keep one sample only: the metrics are accumulated at full resolution anyway
+        K = config.num_samples(sample_period)
+        return dataclasses.replace(config, save_every=K)
+    K = config.num_samples(sample_period)
+    if K % traces:
+        raise ScenarioError("traces", f"must divide the number of samples {K} (t1 / Ts)")
+    return dataclasses.replace(config, save_every=K // traces)
+
+
+def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int | None):
+    """index -> (NN metrics, nominal metrics, params[, traces]), for one variant."""
+    config = _trace_config(scenario.simulation, scenario.sample_period, traces)
+
+    def one(index):
+        sc, params = perturbed(scenario, plan, index, key)
+        r_nn = simulate(build(sc, checks=False), config)
+        r_nom = simulate(build(nominal_scenario(sc), checks=False), config)
+        out = {
+            "params": params,
+            **{f"nn_{k}": v for k, v in run_metrics(r_nn).items()},
+            **{f"nominal_{k}": v for k, v in run_metrics(r_nom).items()},
+        }
+        if traces:
+            out |= {"trace_t": r_nn.t, "trace_y_ref": r_nn.y_ref, "trace_y_nn": r_nn.y, "trace_y_nominal": r_nom.y}
+        return out
+
+    return one
+
+
+# -- execution --------------------------------------------------------------------------
+
+
+def _fingerprint(scenario: Scenario, perturbations, n, seed, chunk_size, traces) -> str:
+    spec = {
+        "scenario": scenario_to_toml(scenario),
+        "perturbations": [dataclasses.asdict(p) for p in perturbations],
+        "n": n,
+        "seed": seed,
+        "chunk_size": chunk_size,
+        "traces": traces,
+    }
+    return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """Per-run arrays (``runs``: name -> array, one row per run) and the summary."""
+
+    runs: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    plan: SweepPlan
+
+    def save(self, out: str | Path) -> None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _atomic_savez(out / "runs.npz", **self.runs)
+        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
+
+
+def sweep(
+    scenario: Scenario,
+    perturbations: Sequence[Perturbation] | None = None,
+    n: int = 1000,
+    key: int = 0,
+    *,
+    chunk_size: int = 256,
+    out: str | Path | None = None,
+    resume: bool = True,
+    traces: int | None = None,
+    devices: Sequence[jax.Device] | None = None,
+    progress: bool = True,
+) -> SweepResult:
+    """Run a paired Monte Carlo sweep.
+
+    Parameters
+    ----------
+    scenario
+        The nominal scenario.
+    perturbations
+        What to perturb (:class:`Perturbation`); default :func:`default_perturbations`.
+    n
+        Draws per grid point and structural variant (just ``n`` runs without grids).
+    key
+        Seed of the draws.
+    chunk_size
+        Runs per ``vmap`` chunk (rounded up to a multiple of the device count).
+    out
+        Folder for the chunk files (``chunks/``), ``runs.npz`` and ``summary.json``.
+        Every finished chunk is written as it completes; with ``resume`` a rerun with
+        the same settings skips the chunks already on disk.
+    resume
+        Reuse finished chunks in ``out`` (only if the settings match).
+    traces
+        Keep this many down-sampled trace intervals of ``y`` per run (``None``: none).
+    devices
+        Devices to shard chunks over (default: all of ``jax.devices()``).
+    progress
+        Show a tqdm bar (runs done, runs per second, ETA).
+
+    Returns
+    -------
+    SweepResult
+    """
+    perturbations = list(default_perturbations(scenario) if perturbations is None else perturbations)
+    plan = make_plan(scenario, perturbations, n)
+    devices = list(jax.devices() if devices is None else devices)
+    nd = len(devices)
+    chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
+    mesh = Mesh(np.array(devices), ("runs",))
+    sharding = NamedSharding(mesh, PartitionSpec("runs"))
+    base_key = jax.random.PRNGKey(key)
+    chunk_dir = None
+    if out is not None:
+        out = Path(out)
+        chunk_dir = out / "chunks"
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        fp = _fingerprint(scenario, perturbations, n, key, chunk_size, traces)
+        manifest = out / "sweep.json"
+        if manifest.exists() and resume:
+            old = json.loads(manifest.read_text())
+            if old.get("fingerprint") != fp:
+                raise ScenarioError(str(manifest), "an existing sweep with other settings is in this folder; use another --out or --no-resume")
+        elif not resume:
+            for f in chunk_dir.glob("chunk_*.npz"):
+                f.unlink()
+        manifest.write_text(json.dumps({"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size}))
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=plan.total_runs, unit="run", desc="sweep", smoothing=0.1)
+
+    parts: list[dict[str, np.ndarray]] = []
+    R = plan.runs_per_variant
+    chunk_id = 0
+    for vi, variant in enumerate(plan.variants):
+        sc = scenario
+        for path, value in variant.items():
+            sc = _replace_static(sc, path, value)
+        fn = jax.jit(jax.vmap(_paired_fn(sc, plan, base_key, traces)), in_shardings=sharding)
+        for start in range(0, R, chunk_size):
+            stop = min(R, start + chunk_size)
+            path = None if chunk_dir is None else chunk_dir / f"chunk_{chunk_id:06d}.npz"
+            chunk_id += 1
+            if path is not None and resume and path.exists():
+                with np.load(path) as f:
+                    parts.append(dict(f))
+                if bar is not None:
+                    bar.update(stop - start)
+                continue
+            idx = np.arange(start, start + chunk_size)
+            idx = np.minimum(idx, R - 1)  # pad the last chunk; padded rows dropped below
+            res = fn(jax.device_put(jnp.asarray(idx), sharding))
+            res = {k: np.asarray(v)[: stop - start] for k, v in res.items()}
+            res["index"] = np.arange(start, stop)
+            res["variant"] = np.full(stop - start, vi)
+            parts.append(res)
+            if path is not None:
+                _atomic_savez(path, **res)
+            if bar is not None:
+                bar.update(stop - start)
+    if bar is not None:
+        bar.close()
+    runs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    result = SweepResult(runs=runs, summary=summarize(runs, plan), plan=plan)
+    if out is not None:
+        result.save(out)
+    return result
+
+
+# -- summary ----------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float] | None:
+    """95 % Wilson score interval of a binomial proportion (``None`` if ``n = 0``)."""
+    if n == 0:
+        return None
+    p = successes / n
+    d = 1 + z**2 / n
+    c = (p + z**2 / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def _finite_or_none(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _quantiles(x: np.ndarray) -> dict[str, float | None]:
+    x = x[np.isfinite(x)]
+    qs = (5, 25, 50, 75, 95)
+    if x.size == 0:
+        return {f"q{q:02d}": None for q in qs}
+    return {f"q{q:02d}": float(np.percentile(x, q)) for q in qs}
+
+
+def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -> dict[str, Any]:
+    """The sweep's summary (``summary.json``): bounded rates with 95 % Wilson intervals,
+    RMS-error quantiles, the paired improvement, the worst cases and the diverged runs.
+    Every statistic is taken over finite values only; an empty set gives ``null``."""
+    names = plan.param_names
+    out: dict[str, Any] = {"total_runs": int(runs["index"].shape[0]), "parameters": list(names)}
+    if len(plan.variants) > 1:
+        out["variants"] = [{k: v for k, v in var.items()} for var in plan.variants]
+
+    def params_of(i):
+        return {n: float(runs["params"][i, j]) for j, n in enumerate(names)} | (
+            {"variant": int(runs["variant"][i])} if len(plan.variants) > 1 else {}
+        )
+
+    N = out["total_runs"]
+    for loop in ("nn", "nominal"):
+        status = runs[f"{loop}_status"]
+        bounded = status == Status.FINISHED
+        nb = int(bounded.sum())
+        rms = np.where(bounded, runs[f"{loop}_rms_error"], np.nan)
+        ci = wilson_interval(nb, N)
+        out[loop] = {
+            "bounded": nb,
+            "diverged": int((status == Status.DIVERGED).sum()),
+            "solver_failure": int((status == Status.SOLVER_FAILURE).sum()),
+            "bounded_rate": nb / N if N else None,
+            "bounded_rate_ci95": list(ci) if ci else None,
+            "rms_error": _quantiles(rms),
+            "max_u": _quantiles(np.where(bounded, runs[f"{loop}_max_u"], np.nan)),
+        }
+    both = (runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)
+    rn, rm = runs["nn_rms_error"][both], runs["nominal_rms_error"][both]
+    rel = (rm - rn) / np.where(rm > 0, rm, np.nan)
+    out["paired"] = {
+        "both_bounded": int(both.sum()),
+        "nn_better_fraction": float(np.mean(rn < rm)) if both.any() else None,
+        "relative_rms_improvement": _quantiles(rel),
+        "nn_only_bounded": int(((runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] != Status.FINISHED)).sum()),
+        "nominal_only_bounded": int(((runs["nn_status"] != Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)).sum()),
+    }
+    rms_nn = np.where(runs["nn_status"] == Status.FINISHED, runs["nn_rms_error"], -np.inf)
+    order = np.argsort(-rms_nn)[:worst]
+    out["worst_bounded_nn"] = [
+        {"run": int(i), "rms_error": float(rms_nn[i]), **params_of(i)} for i in order if np.isfinite(rms_nn[i])
+    ]
+    for loop in ("nn", "nominal"):
+        dead = np.flatnonzero(runs[f"{loop}_status"] != Status.FINISHED)
+        out[f"{loop}_diverged_runs"] = [
+            {"run": int(i), "status": Status(int(runs[f"{loop}_status"][i])).label,
+             "t_diverged": _finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
+            for i in dead[:20]
+        ]  # fmt: skip
+    return out
+
+
+def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any]]:
+    """Read a sweep TOML: ``[[perturbation]]`` tables and an optional ``[sweep]`` table
+    (``n``, ``seed``, ``chunk_size``, ``traces``)."""
+    from ._scenario import tomllib
+
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except OSError as e:
+        raise ScenarioError(str(path), f"cannot read the file ({e.strerror})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(str(path), f"malformed TOML ({e})") from None
+    unknown = set(data) - {"perturbation", "sweep"}
+    if unknown:
+        raise ScenarioError(sorted(unknown)[0], "unknown section; known: [sweep], [[perturbation]]")
+    settings = data.get("sweep", {})
+    bad = set(settings) - {"n", "seed", "chunk_size", "traces"}
+    if bad:
+        raise ScenarioError(f"sweep.{sorted(bad)[0]}", "unknown key; known: n, seed, chunk_size, traces")
+    fields = {f.name for f in dataclasses.fields(Perturbation)}
+    perts = []
+    for i, table in enumerate(data.get("perturbation", [])):
+        extra = set(table) - fields
+        if extra:
+            raise ScenarioError(f"perturbation[{i}].{sorted(extra)[0]}", f"unknown key; known: {sorted(fields)}")
+        if "path" not in table:
+            raise ScenarioError(f"perturbation[{i}]", "needs a path")
+        try:
+            perts.append(Perturbation(**table))
+        except TypeError as e:
+            raise ScenarioError(f"perturbation[{i}]", str(e)) from None
+    return perts, settings

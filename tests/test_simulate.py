@@ -1,0 +1,306 @@
+"""nmp_jax.simulate: agreement with independent integrations, convergence order,
+invariants of the loop, vmap/jit, gradients, and the divergence status."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import nmp_jax as nj
+from helpers import (
+    ADAPTIVE_M0,
+    ADAPTIVE_T1,
+    NOMINAL_T1,
+    TS,
+    X0,
+    NominalLoopODE,
+    adaptive_scenario,
+    build_jit,
+    central_fd_richardson,
+    delta1_formula,
+    delta2_formula,
+    nominal_scenario,
+    paper_scenario,
+    simulate_scenario,
+    sine_command,
+)
+
+# ======================================================================================
+# 4. The loop without the network against scipy.integrate.solve_ivp
+# ======================================================================================
+
+NOMINAL_CASES = {
+    # compensator on: the LTR observer has a pole near -29, so rk4 needs h = Ts/4
+    "compensator-rk4": dict(compensator=True, substeps=4),
+    "no-compensator-rk4": dict(compensator=False, substeps=1),
+    "compensator-tsit5-adaptive": dict(compensator=True, solver="tsit5", adaptive=True, rtol=1e-10, atol=1e-12),
+}
+
+
+@pytest.mark.parametrize("case", list(NOMINAL_CASES))
+def test_nominal_loop_matches_solve_ivp(case):
+    s = nominal_scenario(**NOMINAL_CASES[case])
+    r = simulate_scenario(s)
+    assert r.status_name == "finished"
+    t = np.asarray(r.t)
+    np.testing.assert_allclose(t, TS * np.arange(round(NOMINAL_T1 / TS) + 1), atol=1e-12)
+    ode = NominalLoopODE.from_loop(build_jit(s), sine_command())
+    ref = ode.solve(X0, t, rtol=1e-10, atol=1e-12)
+    for name in ("yc", "y", "y_ref", "u", "u_dc", "E", "E_hat"):
+        got = np.asarray(getattr(r, name))
+        np.testing.assert_allclose(got, ref[name].reshape(got.shape), rtol=0, atol=1e-6, err_msg=name)
+    # the recorded uncertainties are the stated formulas along the trajectory
+    np.testing.assert_allclose(np.asarray(r.delta1), [delta1_formula(x) for x in ref["x"]], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.delta2).reshape(-1), [delta2_formula(x) for x in ref["x"]], atol=1e-6)
+    # and the network stays silent
+    np.testing.assert_array_equal(np.asarray(r.u_nn), 0.0)
+    # the run is non-trivial: the plant does not track (no NN), y moves by O(1)
+    assert np.ptp(ref["y"]) > 0.5
+
+
+# ======================================================================================
+# 5. Plant = design model: E stays 0, y = y_ref, with the NN enabled
+# ======================================================================================
+
+
+def _design_model_plant():
+    m = nj.Scenario().model
+    return nj.LinearNormalFormPlant(m.F0, m.g0, m.h0, m.a, m.b)
+
+
+LINEAR_T1 = 3.0
+
+
+@pytest.fixture(scope="module")
+def matched_run():
+    s = paper_scenario(plant=_design_model_plant(), t1=LINEAR_T1)
+    loop = build_jit(s)
+    return s, loop, nj.simulate(loop, s.simulation)
+
+
+def test_matched_plant_zero_error(matched_run):
+    s, loop, r = matched_run
+    assert loop.network_enabled and r.status_name == "finished"
+    np.testing.assert_allclose(np.asarray(r.y), np.asarray(r.y_ref), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.E), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.E_hat), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.u_nn), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.delta1), 0.0, atol=1e-12)
+    # the loop is really driven: y follows the square command's reference
+    assert np.max(np.abs(np.asarray(r.y))) > 0.3
+
+
+def test_matched_plant_weights_decay_by_sigma_modification(matched_run):
+    # with E_hat = 0 the laws (22) reduce to M' = -F k M (M0 = 0 stays 0) and
+    # N' = -G k N: N(t) = N0 exp(-G k t)
+    s, loop, r = matched_run
+    G, k = float(s.network.G), float(s.network.k)
+    np.testing.assert_allclose(np.asarray(r.M_final), 0.0, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(r.N_final), np.asarray(loop.N0) * np.exp(-G * k * LINEAR_T1), rtol=1e-8)
+    norm_N0 = np.linalg.norm(np.asarray(loop.N0))
+    np.testing.assert_allclose(np.asarray(r.norm_N), norm_N0 * np.exp(-G * k * np.asarray(r.t)), rtol=1e-8)
+
+
+# ======================================================================================
+# 6. Convergence order of the fixed-step solvers
+# ======================================================================================
+
+CONV_TS = 0.04  # a coarse sample period, halved by substeps; network off: a smooth ODE
+
+
+@pytest.fixture(scope="module")
+def convergence_reference():
+    s = nominal_scenario(compensator=False, sample_period=CONV_TS)
+    loop = build_jit(s)
+    t = CONV_TS * np.arange(round(NOMINAL_T1 / CONV_TS) + 1)
+    ref = NominalLoopODE.from_loop(loop, sine_command()).solve(X0, t, rtol=1e-13, atol=1e-15)
+    return loop, ref
+
+
+def _error(r, ref):
+    return max(
+        np.max(np.abs(np.asarray(getattr(r, k)).reshape(ref[k].shape) - ref[k]))
+        for k in ("y", "y_ref", "E", "E_hat")
+    )
+
+
+def _observed_orders(loop, ref, solver, substeps):
+    errs = []
+    for m in substeps:
+        cfg = nj.SimulationConfig(t1=NOMINAL_T1, solver=solver, substeps=m)
+        errs.append(_error(nj.simulate(loop, cfg), ref))
+    errs = np.array(errs)
+    return errs, np.log2(errs[:-1] / errs[1:])
+
+
+@pytest.mark.parametrize("solver,order", [("euler", 1), ("heun", 2), ("rk4", 4)])
+def test_convergence_order(convergence_reference, solver, order):
+    loop, ref = convergence_reference
+    errs, p = _observed_orders(loop, ref, solver, (1, 2, 4))
+    assert errs[-1] > 1e-12, "the error must stay above the reference's accuracy"
+    assert abs(p[-1] - order) < 0.15, (errs, p)
+    assert abs(p[0] - order) < 0.25, (errs, p)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver,order", [("midpoint", 2), ("ralston", 2), ("bosh3", 3)])
+def test_convergence_order_more_solvers(convergence_reference, solver, order):
+    loop, ref = convergence_reference
+    errs, p = _observed_orders(loop, ref, solver, (1, 2, 4))
+    assert abs(p[-1] - order) < 0.2, (errs, p)
+
+
+# ======================================================================================
+# 7. vmap equals a loop of single runs; jit equals eager
+# ======================================================================================
+
+
+def _with(s, amplitude, F):
+    return eqx.tree_at(lambda s: (s.command.amplitude, s.network.F), s, (amplitude, F))
+
+
+def test_vmap_equals_loop_of_single_runs():
+    s = adaptive_scenario(network={"M0": ADAPTIVE_M0})
+    amps, Fs = jnp.array([1.0, 0.5, -0.8]), jnp.array([10.0, 2.0, 30.0])
+    batched = jax.vmap(lambda a, F: nj.run(_with(s, a, F)))(amps, Fs)
+    assert batched.y.shape == (3, round(ADAPTIVE_T1 / TS) + 1)
+    assert list(batched.status_name) == ["finished"] * 3
+    for i in range(3):
+        single = simulate_scenario(_with(s, amps[i], Fs[i]))
+        for name in nj.Result.ARRAYS + ("M_final", "N_final"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(batched, name))[i], np.asarray(getattr(single, name)),
+                rtol=1e-10, atol=1e-12, err_msg=name,
+            )  # fmt: skip
+    # the batch members really differ (the vmap did not broadcast one run)
+    assert np.max(np.abs(np.asarray(batched.u_nn[0] - batched.u_nn[2]))) > 1e-3
+
+
+def test_jit_equals_eager():
+    s = adaptive_scenario(network={"M0": ADAPTIVE_M0})
+    loop = build_jit(s)
+    jitted = nj.simulate(loop, s.simulation)  # t1 = 5, compiled (shared with other tests)
+    short = nj.SimulationConfig(t1=0.03)
+    with jax.disable_jit():
+        eager = nj.simulate(loop, short)
+    n = 4
+    for name in ("y", "y_ref", "u", "u_nn", "u_dc", "E", "E_hat", "norm_M", "norm_N"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(eager, name)), np.asarray(getattr(jitted, name))[:n],
+            rtol=1e-12, atol=1e-14, err_msg=name,
+        )  # fmt: skip
+    assert np.max(np.abs(np.asarray(eager.u_nn))) > 1e-3  # the network is active
+
+
+# ======================================================================================
+# 8. Gradients w.r.t. F, G, k against central finite differences
+# ======================================================================================
+
+
+def _with_gains(s, p):
+    return eqx.tree_at(lambda s: (s.network.F, s.network.G, s.network.k), s, (p[0], p[1], p[2]))
+
+
+def test_gradient_of_tracking_loss_matches_finite_differences():
+    s = adaptive_scenario(network={"M0": ADAPTIVE_M0})
+
+    def loss(p):
+        r = nj.run(_with_gains(s, p))
+        return jnp.mean((r.y - r.y_ref) ** 2)
+
+    p0 = np.array([10.0, 10.0, 0.1])
+    value, grad = jax.jit(jax.value_and_grad(loss))(jnp.asarray(p0))
+    grad = np.asarray(grad)
+    assert np.all(np.isfinite(grad)) and np.all(grad != 0.0)
+
+    def loss_fd(p):  # a separate path: jit-compiled build, then simulate
+        r = simulate_scenario(_with_gains(s, jnp.asarray(p)))
+        return float(jnp.mean((r.y - r.y_ref) ** 2))
+
+    assert loss_fd(p0) == pytest.approx(float(value), rel=1e-12)
+    fd = central_fd_richardson(loss_fd, p0, 1e-3 * np.abs(p0))
+    rel = np.abs(grad - fd) / np.abs(fd)
+    assert np.all(rel <= 1e-5), (grad, fd, rel)
+
+
+# ======================================================================================
+# 15. Status: diverged runs are never silent
+# ======================================================================================
+
+
+def _check_divergence_record(r, t1):
+    assert r.status_name == "diverged"
+    t_div = float(r.t_diverged)
+    assert 0 < t_div <= t1 and np.isfinite(t_div)
+    assert abs(t_div / TS - round(t_div / TS)) < 1e-9  # at a sample instant
+    t = np.asarray(r.t)
+    before, after = t < t_div - 1e-9, t >= t_div - 1e-9
+    assert after.any() and before.any()
+    for name in ("y", "y_ref", "u", "u_nn", "E", "E_hat", "norm_M"):
+        a = np.asarray(getattr(r, name))
+        assert np.all(np.isfinite(a[before])), name
+        assert np.all(np.isnan(a[after])), name
+    return t_div
+
+
+def test_printed_observer_diverges_in_the_example():
+    # PAPER.md section 5: observer (21) as printed does not see u_NN; in the example
+    # the adaptive loop with it blows up within a few seconds (README)
+    s = adaptive_scenario(observer={"variant": "printed"})
+    r = simulate_scenario(s)
+    t_div = _check_divergence_record(r, ADAPTIVE_T1)
+    assert t_div < 3.0
+    # what blows up is the adaptation: |M| grows by orders of magnitude before t_div
+    norm_M = np.asarray(r.norm_M)
+    assert np.nanmax(norm_M) > 100 * max(norm_M[10], 1e-3)
+
+
+def test_known_input_observer_finishes():
+    r = simulate_scenario(adaptive_scenario())
+    assert r.status_name == "finished"
+    assert np.isinf(float(r.t_diverged))
+    for name in nj.Result.ARRAYS:
+        assert np.all(np.isfinite(np.asarray(getattr(r, name)))), name
+
+
+def test_large_command_finite_time_escape_matches_solve_ivp():
+    # a big command drives the nominal loop into the finite-time escape of z1 z2^2;
+    # solve_ivp locates the time the state crosses the divergence bound 1e6
+    amplitude = 30.0
+    s = nominal_scenario(compensator=False, command=nj.Command("sine", amplitude, 3.0))
+    r = simulate_scenario(s)
+    t_div = _check_divergence_record(r, NOMINAL_T1)
+    ode = NominalLoopODE.from_loop(build_jit(s), sine_command(amplitude, 3.0))
+
+    def crossing(t, w):
+        return np.max(np.abs(w)) - 1e6
+
+    crossing.terminal = True
+    sol = ode.solve(X0, [0.0, NOMINAL_T1], events=crossing, rtol=1e-10, atol=1e-10)["sol"]
+    (t_cross,) = sol.t_events[0]
+    # the sampler checks at t_k: the first sample instant at or after the crossing
+    assert t_cross <= t_div + 1e-9 and t_div - t_cross < 2 * TS + 1e-9, (t_cross, t_div)
+
+
+def test_same_config_moderate_command_finishes():
+    # the same (compiled) nominal loop with a moderate command stays bounded
+    s = nominal_scenario(compensator=False, command=nj.Command("sine", 3.0, 3.0))
+    assert simulate_scenario(s).status_name == "finished"
+
+
+# ======================================================================================
+# Down-sampling
+# ======================================================================================
+
+
+def test_save_every_keeps_every_nth_sample():
+    s = nominal_scenario(compensator=False)
+    full = simulate_scenario(s)
+    s10 = nominal_scenario(compensator=False, save_every=10)
+    sub = simulate_scenario(s10)
+    np.testing.assert_allclose(np.asarray(sub.t), np.asarray(full.t)[::10], atol=1e-12)
+    for name in ("y", "y_ref", "u", "E", "E_hat"):
+        np.testing.assert_allclose(np.asarray(getattr(sub, name)), np.asarray(getattr(full, name))[::10], rtol=1e-12, atol=1e-14)
