@@ -1,0 +1,194 @@
+"""Monte Carlo sweeps: invariance to chunking and sharding, resume after a kill,
+divergence accounting, and the plant-equals-model check."""
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import nmp_jax as nj
+from nmp_jax._sweep import Perturbation, summarize, sweep, wilson_interval
+
+SHORT_TOML = """
+[simulation]
+t1 = 2.0
+[network]
+hidden = 4
+"""
+
+
+def short_scenario(t1=2.0):
+    sc = nj.loads_scenario(SHORT_TOML)
+    return dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=t1))
+
+
+PERTS = [
+    Perturbation("plant.*", "uniform", relative=0.2),
+    Perturbation("command.amplitude", "uniform", low=0.5, high=2.0),
+]
+
+
+def _same_runs(a, b, rtol=0.0):
+    """Equal per-run results; bitwise by default. Across batch sizes (chunking,
+    sharding) XLA vectorises differently, which moves the last bits: rtol=1e-12."""
+    assert set(a) == set(b)
+    for k in a:
+        if rtol and np.issubdtype(a[k].dtype, np.floating):
+            np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=1e-14, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def reference_sweep():
+    return sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=12, progress=False)
+
+
+def test_chunked_equals_one_chunk(reference_sweep):
+    chunked = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=5, progress=False)
+    _same_runs(chunked.runs, reference_sweep.runs, rtol=1e-12)
+
+
+def test_draws_follow_the_perturbations(reference_sweep):
+    runs = reference_sweep.runs
+    names = reference_sweep.plan.param_names
+    nominal = nj.CDC2002Plant()
+    for j, name in enumerate(names):
+        v = runs["params"][:, j]
+        if name == "command.amplitude":
+            assert np.all((v >= 0.5) & (v <= 2.0))
+        else:
+            c = float(getattr(nominal, name.split(".")[1]))
+            lo, hi = sorted([0.8 * c, 1.2 * c])
+            assert np.all((v >= lo - 1e-12) & (v <= hi + 1e-12)), name
+    # a re-simulation of one drawn run, built by hand, gives the same metrics
+    i = 7
+    sc = short_scenario()
+    plant = nj.CDC2002Plant(**{n.split(".")[1]: float(runs["params"][i, j]) for j, n in enumerate(names) if n.startswith("plant.")})
+    sc = dataclasses.replace(sc, plant=plant, command=nj.Command(amplitude=float(runs["params"][i, names.index("command.amplitude")])))
+    r = nj.run(sc)
+    np.testing.assert_allclose(float(nj.tracking_rms(r)), runs["nn_rms_error"][i], rtol=1e-10)
+
+
+def test_sharded_equals_unsharded(tmp_path, reference_sweep):
+    script = tmp_path / "sharded.py"
+    script.write_text(
+        "import jax, numpy as np, sys\n"
+        "jax.config.update('jax_enable_x64', True)\n"
+        "assert len(jax.devices()) == 2, jax.devices()\n"
+        "sys.path.insert(0, %r)\n" % str(Path(__file__).parent)
+        + "from test_sweep import short_scenario, PERTS\n"
+        "from nmp_jax._sweep import sweep\n"
+        "r = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=6, progress=False)\n"
+        "np.savez(sys.argv[1], **r.runs)\n"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = tmp_path / "sharded.npz"
+    subprocess.run([sys.executable, str(script), str(out)], check=True, env=env, timeout=600)
+    with np.load(out) as f:
+        _same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
+
+
+def test_plant_equal_to_model_gives_zero_error():
+    # Plant (27) with these coefficients is the design model (28) plus a decoupled z2.
+    as_model = {"xi_z1": -1.0, "xi_z2": 0.0, "z1_z1": 1.0, "z1_z1z2sq": 0.0, "z1_xi": 2.0, "z2_z1": 0.0, "z2_xi": 0.0}
+    perts = [Perturbation(f"plant.{k}", "grid", values=[v]) for k, v in as_model.items()]
+    perts.append(Perturbation("command.amplitude", "uniform", low=0.5, high=2.0))
+    r = sweep(short_scenario(t1=4.0), perts, n=4, key=0, chunk_size=4, progress=False)
+    assert np.all(r.runs["nn_status"] == 0) and np.all(r.runs["nominal_status"] == 0)
+    assert np.max(r.runs["nn_rms_error"]) < 1e-12
+    assert np.max(r.runs["nominal_rms_error"]) < 1e-12
+    assert np.max(r.runs["nn_max_u_nn"]) < 1e-12
+
+
+def test_divergence_is_counted_and_statistics_stay_finite():
+    amps = [0.5, 1.0, 4.0, 8.0, 16.0, 32.0]
+    perts = [Perturbation("command.amplitude", "grid", values=amps)]
+    sc = short_scenario(t1=6.0)
+    r = sweep(sc, perts, n=1, key=0, chunk_size=6, progress=False)
+    # independent count: one plain run per amplitude
+    expected = [nj.run(dataclasses.replace(sc, command=nj.Command(amplitude=a))).status_name for a in amps]
+    got = [nj.Status(int(s)).label for s in r.runs["nn_status"]]
+    assert got == expected
+    n_div = expected.count("diverged")
+    assert 0 < n_div < len(amps), "the grid should hold both bounded and diverged runs"
+    s = r.summary
+    assert s["nn"]["diverged"] == n_div and s["nn"]["bounded"] == len(amps) - n_div
+    assert [d["run"] for d in s["nn_diverged_runs"]] == [i for i, e in enumerate(expected) if e == "diverged"]
+    for d in s["nn_diverged_runs"]:
+        assert 0 < d["t_diverged"] <= 6.0
+    text = json.dumps(s, allow_nan=False)  # raises on any NaN or inf
+    assert "NaN" not in text
+
+
+def test_summary_of_all_diverged_has_no_nan():
+    runs = {
+        "index": np.arange(3), "variant": np.zeros(3, int), "params": np.zeros((3, 0)),
+        **{f"{lp}_{k}": np.full(3, v) for lp in ("nn", "nominal") for k, v in
+           (("status", 1), ("t_diverged", 1.0), ("rms_error", 5.0), ("max_u", 3.0))},
+    }  # fmt: skip
+    from nmp_jax._sweep import SweepPlan
+
+    s = summarize(runs, SweepPlan((), (), ({},), 3))
+    json.dumps(s, allow_nan=False)
+    assert s["nn"]["bounded"] == 0 and s["nn"]["rms_error"]["q50"] is None
+
+
+def test_wilson_interval_matches_closed_form():
+    lo, hi = wilson_interval(30, 100)
+    # closed form (Wilson 1927), z = 1.959964
+    z, p, n = 1.959964, 0.3, 100
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert abs(lo - (c - h)) < 1e-12 and abs(hi - (c + h)) < 1e-12
+    assert wilson_interval(0, 0) is None
+
+
+def test_killed_sweep_resumes_to_identical_results(tmp_path):
+    cfg = tmp_path / "scenario.toml"
+    cfg.write_text(SHORT_TOML.replace("t1 = 2.0", "t1 = 20.0"))
+    cmd = [sys.executable, "-m", "nmp_jax.cli", "sweep", "--config", str(cfg), "--n", "40",
+           "--chunk-size", "4", "--no-progress"]  # fmt: skip
+    whole = tmp_path / "whole"
+    subprocess.run(cmd + ["--out", str(whole)], check=True, timeout=600, capture_output=True)
+    broken = tmp_path / "broken"
+    proc = subprocess.Popen(cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    chunks = broken / "chunks"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if chunks.exists() and len(list(chunks.glob("chunk_*.npz"))) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(list(chunks.glob("chunk_*.npz")))
+    assert 2 <= done_before < 10, f"the kill should land mid-sweep ({done_before} of 10 chunks)"
+    assert not (broken / "runs.npz").exists()
+    res = subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
+    with np.load(whole / "runs.npz") as a, np.load(broken / "runs.npz") as b:
+        _same_runs(dict(a), dict(b))
+    assert json.loads((whole / "summary.json").read_text()) == json.loads((broken / "summary.json").read_text())
+    del res
+
+
+def test_bad_sweep_inputs_name_the_key(tmp_path):
+    with pytest.raises(nj.ScenarioError, match="plant.nope"):
+        sweep(short_scenario(), [Perturbation("plant.nope", "uniform", low=0, high=1)], n=2, progress=False)
+    with pytest.raises(nj.ScenarioError, match="network.hidden"):
+        Perturbation("network.hidden", "uniform", low=1, high=2)
+    with pytest.raises(nj.ScenarioError, match="uniform needs"):
+        Perturbation("network.F", "uniform")
+    f = tmp_path / "s.toml"
+    f.write_text("[[perturbation]]\npath = 'network.F'\nkind = 'uniform'\nlow = 1\nhigh = 2\nbogus = 3\n")
+    from nmp_jax._sweep import load_sweep_file
+
+    with pytest.raises(nj.ScenarioError, match=r"perturbation\[0\].bogus"):
+        load_sweep_file(f)
