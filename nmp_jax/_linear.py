@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 import numpy as np
 from jaxtyping import Array, ArrayLike
 
@@ -115,7 +116,10 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
     sylvester = jnp.kron(A.T, eye_n) - jnp.kron(eye_n, F)
     T_of_G = jnp.linalg.solve(sylvester, jnp.kron(C.T, eye_n))  # vec(T) = T_of_G vec(G)
     target = eye_n.T.reshape(-1)
-    g = jnp.linalg.solve(T_of_G.T @ T_of_G, T_of_G.T @ target)
+    # least squares by QR, not the normal equations, whose squared condition number
+    # makes K (and its derivatives) noisy
+    Qf, Rf = jnp.linalg.qr(T_of_G)
+    g = jax.scipy.linalg.solve_triangular(Rf, Qf.T @ target)
     G = g.reshape(p, n).T
     T = (T_of_G @ g).reshape(n, n).T
     return jnp.linalg.solve(T, G)

@@ -15,9 +15,11 @@ Semantics (fixed; see README "Semantics"):
 from __future__ import annotations
 
 import enum
+import functools
 
 import diffrax
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.flatten_util
 import jax.numpy as jnp
@@ -66,6 +68,10 @@ class SimulationConfig(eqx.Module):
         tableau with its stages unrolled; ``"diffrax"`` calls the solver's own
         ``step`` (identical numbers, slower on CPU). Implicit solvers always use
         ``"diffrax"``.
+    checkpoints
+        ``None``: plain ``lax.scan`` (reverse mode stores every step). An integer:
+        online (treeverse) checkpointing with that many checkpoints, so reverse-mode
+        memory does not grow with the horizon; not forward-mode differentiable.
     """
 
     t1: float = eqx.field(default=90.0, static=True)
@@ -78,6 +84,7 @@ class SimulationConfig(eqx.Module):
     divergence_bound: float = eqx.field(default=1e6, static=True)
     save_every: int = eqx.field(default=1, static=True)
     stepper: str = eqx.field(default="unrolled", static=True)
+    checkpoints: int | None = eqx.field(default=None, static=True)
 
     def __check_init__(self):
         if self.stepper not in ("unrolled", "diffrax"):
@@ -95,6 +102,8 @@ class SimulationConfig(eqx.Module):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {v!r}.")
+        if self.checkpoints is not None and (isinstance(self.checkpoints, bool) or not isinstance(self.checkpoints, int) or self.checkpoints < 1):
+            raise ValueError(f"`checkpoints` must be None or a positive integer, got {self.checkpoints!r}.")
         if not self.divergence_bound > 0:
             raise ValueError(f"`divergence_bound` must be positive, got {self.divergence_bound}.")
 
@@ -321,12 +330,17 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
         u_before = jnp.where(keep, loop.signals(t + Ts, unravel(x), held).u, zero)
         return (x, buffer, u_before, new_status, t_div, metrics), rec
 
+    if config.checkpoints is None:
+        scan = jax.lax.scan
+    else:
+        scan = functools.partial(eqxi.scan, kind="checkpointed", checkpoints=config.checkpoints)
+
     def save_block(carry, j):
         # record at the block's first sample, then S - 1 samples without recording
         carry, rec = sample_step(carry, j * S, record=True)
         if S > 1:
-            carry, _ = jax.lax.scan(
-                lambda c, k: sample_step(c, k, record=False), carry, j * S + jnp.arange(1, S)
+            carry, _ = scan(
+                lambda c, k: (sample_step(c, k, record=False)[0], None), carry, j * S + jnp.arange(1, S)
             )
         return carry, rec
 
@@ -338,7 +352,7 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
         jnp.asarray(jnp.inf, dtype),
         RunningMetrics.zeros(dtype),
     )
-    carry, recs = jax.lax.scan(save_block, carry0, jnp.arange(K // S))
+    carry, recs = scan(save_block, carry0, jnp.arange(K // S))
     x, buffer, u_before, status, t_div, metrics = carry
     # the final instant t1, with its own sample update
     t, xt, _, _, s, alive, metrics = observe(jnp.asarray(K), x, buffer, u_before, status, metrics)

@@ -1,0 +1,416 @@
+"""Gradient-based tuning of design parameters through the whole closed-loop simulation.
+
+Parameters are tuned in an unconstrained space (``theta``): positive gains through
+``log``, matrices that must stay positive definite through a Cholesky factor. The loss
+is computed from the statistics that :func:`simulate` accumulates at every sample, so
+no trajectory is stored; reverse mode through long horizons uses online (treeverse)
+checkpointing with a fixed number of checkpoints (``SimulationConfig.checkpoints``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ._scenario import Scenario, ScenarioError, build
+from ._simulate import Result, Status, simulate
+from ._sweep import Perturbation, _get, _set, make_plan, perturbed
+
+# -- losses -----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms; see :func:`loss_terms`.
+
+    Parameters
+    ----------
+    ise, itae, effort, weight_norm
+        Weights of the terms of the same names.
+    divergence
+        Penalty of a run that diverges at ``t_div``: ``divergence (1 - t_div / t1)``
+        is added (the earlier, the worse); the terms above count up to ``t_div``.
+    """
+
+    ise: float = 1.0
+    itae: float = 0.0
+    effort: float = 0.0
+    weight_norm: float = 0.0
+    divergence: float = 100.0
+
+
+def loss_terms(result: Result, sample_period: float, t1: float) -> dict[str, jax.Array]:
+    """The differentiable loss terms of one run (time integrals by the rectangle rule
+    over the sample instants, up to any divergence):
+
+    - ``ise``: ``int (y_ref - y)^2 dt``
+    - ``itae``: ``int t |y_ref - y| dt``
+    - ``effort``: ``int u^2 dt``
+    - ``weight_norm``: ``|M|^2 + |N|_F^2`` at the end
+    - ``divergence``: ``1 - t_div / t1`` if the run diverged, else 0
+    """
+    m = result.metrics
+    alive = result.status == Status.FINISHED
+    frac = jnp.where(alive, 0.0, 1.0 - jnp.minimum(result.t_diverged, t1) / t1)
+    wn = jnp.sum(result.M_final**2) + jnp.sum(result.N_final**2)
+    return dict(
+        ise=sample_period * m.sum_e2,
+        itae=sample_period * m.sum_t_abs_e,
+        effort=sample_period * m.sum_u2,
+        weight_norm=jnp.where(alive, wn, 0.0),
+        divergence=frac,
+    )
+
+
+def weighted_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Array:
+    return sum(getattr(weights, k) * v for k, v in terms.items())
+
+
+def cvar(losses: jax.Array, alpha: float) -> jax.Array:
+    """Conditional value at risk: the mean of the worst ``alpha`` fraction of ``losses``."""
+    if not 0 < alpha <= 1:
+        raise ValueError(f"`alpha` must lie in (0, 1], got {alpha}.")
+    k = max(1, int(math.ceil(alpha * losses.shape[0])))
+    return jnp.mean(jnp.sort(losses)[-k:])
+
+
+# -- parameters -------------------------------------------------------------------------
+
+ALIASES = {
+    "F": "network.F", "G": "network.G", "k": "network.k", "slope": "network.slope",
+    "bias": "network.bias", "init_scale": "network.init_scale", "speed": "observer.speed",
+    "lqr_R": "compensator.lqr_R", "ltr_q": "compensator.ltr_q", "Q": "Q",
+    "lqr_Q": "compensator.lqr_Q", "amplitude": "command.amplitude",
+}  # fmt: skip
+# positive by construction: tuned as log(value)
+POSITIVE = {
+    "network.F", "network.G", "network.k", "network.slope", "network.init_scale",
+    "observer.speed", "compensator.lqr_R", "compensator.ltr_q",
+}  # fmt: skip
+# positive definite matrices: tuned through a Cholesky factor
+PD_MATRICES = {"Q", "compensator.lqr_Q"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Tunable:
+    """One tuned setting: its path and how ``theta`` maps to its value."""
+
+    path: str
+    transform: Literal["log", "cholesky", "identity"]
+    shape: tuple[int, ...]
+
+    def to_theta(self, value: jax.Array) -> jax.Array:
+        if self.transform == "log":
+            return jnp.log(value)
+        if self.transform == "cholesky":
+            L = jnp.linalg.cholesky(value)
+            n = L.shape[0]
+            # log of the diagonal keeps it positive
+            return L[jnp.tril_indices(n)].at[_diag_positions(n)].set(jnp.log(jnp.diag(L)))
+        return value
+
+    def from_theta(self, theta: jax.Array) -> jax.Array:
+        if self.transform == "log":
+            return jnp.exp(theta)
+        if self.transform == "cholesky":
+            n = self.shape[0]
+            t = theta.at[_diag_positions(n)].set(jnp.exp(theta[_diag_positions(n)]))
+            L = jnp.zeros((n, n), theta.dtype).at[jnp.tril_indices(n)].set(t)
+            return L @ L.T
+        return theta
+
+
+def _diag_positions(n: int) -> np.ndarray:
+    rows, cols = np.tril_indices(n)
+    return np.flatnonzero(rows == cols)
+
+
+def _default_matrix(scenario: Scenario, path: str) -> jax.Array:
+    """``Q`` / ``lqr_Q`` default to the identity when the scenario leaves them unset."""
+    loop = build(scenario, checks=False)
+    if path == "Q":
+        return jnp.eye(loop.observer.A.shape[0])
+    return jnp.eye(loop.reference.Abar.shape[0])
+
+
+def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario, list[Tunable]]:
+    """Check the named parameters and pick their transforms.
+
+    Returns the scenario (with defaulted matrices made explicit) and the tunables.
+    Raises :class:`ScenarioError` naming the parameter when it cannot be tuned by
+    gradient: structural or integer settings, and settings the scenario does not use
+    (whose gradient would be a silent zero).
+    """
+    if not names:
+        raise ScenarioError("params", "name at least one parameter")
+    out = []
+    for name in names:
+        path = ALIASES.get(name, name)
+        if path in ("network.hidden", "network.window", "network.delay", "network.enabled",
+                    "compensator.enabled", "observer.variant"):  # fmt: skip
+            raise ScenarioError(name, f"{path} is structural (it sets shapes or code paths); it cannot be tuned by gradient, sweep it instead")
+        if path in ("network.init_seed", "disturbance.noise_seed"):
+            raise ScenarioError(name, f"{path} is an integer seed; it has no gradient")
+        if path == "observer.speed" and scenario.observer.K is not None:
+            raise ScenarioError(name, "observer.speed has no effect: the scenario gives an explicit observer.K")
+        if path.startswith("compensator.") and not scenario.compensator.enabled:
+            raise ScenarioError(name, f"{path} has no effect: the compensator is off")
+        if path.startswith("compensator.") and scenario.compensator.A is not None:
+            raise ScenarioError(name, f"{path} has no effect: the compensator's matrices are given explicitly")
+        if path.startswith("network.") and path != "network.init_scale" and not scenario.network.enabled:
+            raise ScenarioError(name, f"{path} has no effect: the network is off")
+        if path == "network.init_scale" and scenario.network.N0 is not None:
+            raise ScenarioError(name, "network.init_scale has no effect: the scenario gives N0 explicitly")
+        if path in PD_MATRICES:
+            if _get(scenario, path) is None:
+                scenario = _set(scenario, path, _default_matrix(scenario, path))
+            value = jnp.asarray(_get(scenario, path), float)
+            out.append(Tunable(path, "cholesky", tuple(value.shape)))
+            continue
+        try:
+            value = _get(scenario, path)
+        except ScenarioError:
+            raise ScenarioError(name, f"no such parameter (known short names: {sorted(ALIASES)}, or a dotted path)") from None
+        if value is None or not eqx.is_array(value):
+            raise ScenarioError(name, f"{path} is not a numeric setting of this scenario")
+        if not jnp.issubdtype(jnp.result_type(value), jnp.floating):
+            raise ScenarioError(name, f"{path} is not a real number; it has no gradient")
+        if path in POSITIVE:
+            if not bool(jnp.all(jnp.asarray(value) > 0)):
+                raise ScenarioError(name, f"{path} must be > 0 to be tuned on a log scale, got {value}")
+            out.append(Tunable(path, "log", tuple(jnp.shape(value))))
+        else:
+            out.append(Tunable(path, "identity", tuple(jnp.shape(value))))
+    paths = [t.path for t in out]
+    if len(set(paths)) != len(paths):
+        raise ScenarioError("params", "a parameter is named twice")
+    return scenario, out
+
+
+def initial_theta(scenario: Scenario, tunables: Sequence[Tunable]) -> dict[str, jax.Array]:
+    return {t.path: t.to_theta(jnp.asarray(_get(scenario, t.path), float)) for t in tunables}
+
+
+def apply_theta(scenario: Scenario, tunables: Sequence[Tunable], theta: dict[str, jax.Array]) -> Scenario:
+    """The scenario with the tuned values put in. Traceable."""
+    for t in tunables:
+        scenario = _set(scenario, t.path, t.from_theta(theta[t.path]))
+    return scenario
+
+
+def parameter_values(tunables: Sequence[Tunable], theta: dict[str, jax.Array]) -> dict[str, Any]:
+    """Plain values (floats or nested lists) for reports."""
+    out = {}
+    for t in tunables:
+        v = np.asarray(t.from_theta(theta[t.path]))
+        out[t.path] = float(v) if v.ndim == 0 else v.tolist()
+    return out
+
+
+# -- the objective ----------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """What is minimised: the loss of the scenario, or a robust loss over a batch.
+
+    Parameters
+    ----------
+    scenario
+        The scenario being tuned (with the tuned settings at their current values).
+    tunables
+        From :func:`resolve_tunables`.
+    weights
+        Loss weights.
+    perturbations
+        For a robust loss: the draws of the batch (as in :func:`nmp_jax.sweep`).
+    batch
+        Batch size of the robust loss (``0``: the scenario alone).
+    robust
+        ``"mean"`` or ``"cvar"`` over the batch.
+    alpha
+        The CVaR fraction.
+    key
+        Seed of the batch draws; training uses run indices ``0 .. batch - 1``.
+    checkpoints
+        Checkpoints of the reverse-mode pass (bounded memory); ``None``: store all.
+    """
+
+    scenario: Scenario
+    tunables: tuple[Tunable, ...]
+    weights: LossWeights = LossWeights()
+    perturbations: tuple[Perturbation, ...] = ()
+    batch: int = 0
+    robust: Literal["mean", "cvar"] = "mean"
+    alpha: float = 0.2
+    key: int = 0
+    checkpoints: int | None = 64
+
+    def _config(self):
+        sim = self.scenario.simulation
+        K = sim.num_samples(self.scenario.sample_period)
+        return dataclasses.replace(sim, save_every=K, checkpoints=self.checkpoints)
+
+    def run_loss(self, scenario: Scenario) -> jax.Array:
+        r = simulate(build(scenario, checks=False), self._config())
+        return weighted_loss(loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights)
+
+    def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
+        sc = apply_theta(self.scenario, self.tunables, theta)
+        if not self.batch:
+            return self.run_loss(sc)
+        plan = make_plan(self.scenario, self.perturbations, self.batch)
+        key = jax.random.PRNGKey(self.key)
+        losses = jax.vmap(lambda i: self.run_loss(perturbed(sc, plan, i, key)[0]))(jnp.arange(self.batch))
+        return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
+
+
+def gradient(objective: Objective, theta: dict[str, jax.Array], *, mode: Literal["reverse", "forward"] = "reverse"):
+    """``(loss, d loss / d theta)``. ``forward`` mode (for a handful of parameters)
+    needs ``checkpoints = None`` (the checkpointed scan has no forward-mode rule)."""
+    if mode == "reverse":
+        return jax.value_and_grad(objective)(theta)
+    if objective.checkpoints is not None:
+        raise ValueError("forward mode needs `checkpoints=None` in the Objective")
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    f = lambda v: objective(unravel(v))
+    jac = jax.jacfwd(f)(flat)
+    return f(flat), unravel(jac)
+
+
+def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
+    """``|d loss / d theta|`` per parameter (for log-scaled ones: the change of the loss
+    per relative change of the parameter). Ranks what matters most."""
+    _, g = gradient(objective, theta)
+    return {k: float(jnp.linalg.norm(v)) for k, v in g.items()}
+
+
+# -- the optimiser loop -----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """The tuned scenario, the final ``theta`` and the history of the loop."""
+
+    scenario: Scenario
+    theta: dict[str, jax.Array]
+    history: dict[str, list]
+    tunables: tuple[Tunable, ...]
+
+
+def tune(
+    objective: Objective,
+    *,
+    steps: int = 50,
+    optimizer: optax.GradientTransformation | None = None,
+    patience: int | None = 10,
+    min_delta: float = 1e-6,
+    out: str | Path | None = None,
+    resume: bool = True,
+    progress: bool = True,
+    callback: Callable[[int, float], None] | None = None,
+) -> TuneResult:
+    """Minimise ``objective`` with an optax optimiser.
+
+    Parameters
+    ----------
+    objective
+        The :class:`Objective`.
+    steps
+        Most optimiser steps.
+    optimizer
+        Any optax optimiser (default ``optax.adam(0.05)``).
+    patience
+        Stop after this many steps without an improvement of more than ``min_delta``
+        (``None``: never stop early).
+    min_delta
+        See ``patience``.
+    out
+        Folder: ``state.npz`` (``theta`` and the optimiser state, after every step, so a
+        killed run continues) and ``history.json``.
+    resume
+        Continue from ``out/state.npz`` if it is there.
+    progress
+        A tqdm bar showing the loss.
+    callback
+        Called as ``callback(step, loss)`` after every step.
+
+    Returns
+    -------
+    TuneResult
+    """
+    optimizer = optax.adam(0.05) if optimizer is None else optimizer
+    theta = initial_theta(objective.scenario, objective.tunables)
+    opt_state = optimizer.init(theta)
+    history: dict[str, list] = {"loss": [], "params": [], "grad_norm": [], "wall_s": []}
+    start = 0
+    out = None if out is None else Path(out)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        state_file = out / "state.npz"
+        if resume and state_file.exists():
+            with np.load(state_file, allow_pickle=False) as f:
+                flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
+                start = int(f["step"])
+            treedef = jax.tree_util.tree_structure((theta, opt_state))
+            theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
+            history = json.loads((out / "history.json").read_text())
+
+    @eqx.filter_jit
+    def step(theta, opt_state):
+        loss, g = jax.value_and_grad(objective)(theta)
+        # a diverged run has a finite loss by construction; guard the update anyway
+        g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
+        updates, opt_state = optimizer.update(g, opt_state, theta)
+        gnorm = optax.global_norm(g)
+        return optax.apply_updates(theta, updates), opt_state, loss, gnorm
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=start, desc="tune", unit="step")
+    best = min(history["loss"]) if history["loss"] else math.inf
+    since_best = 0
+    t0 = time.perf_counter()
+    for i in range(start, steps):
+        new_theta, new_opt_state, loss, gnorm = step(theta, opt_state)
+        loss = float(loss)
+        # the loss belongs to theta (before the update)
+        history["loss"].append(loss)
+        history["params"].append(parameter_values(objective.tunables, theta))
+        history["grad_norm"].append(float(gnorm))
+        history["wall_s"].append(round(time.perf_counter() - t0, 3))
+        theta, opt_state = new_theta, new_opt_state
+        if out is not None:
+            leaves = jax.tree_util.tree_leaves((theta, opt_state))
+            np.savez(out / "state.tmp.npz", step=i + 1, n_leaves=len(leaves), **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)})
+            (out / "state.tmp.npz").replace(out / "state.npz")
+            (out / "history.json").write_text(json.dumps(history, indent=1))
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.5g}")
+        if callback is not None:
+            callback(i, loss)
+        if loss < best - min_delta:
+            best, since_best = loss, 0
+        else:
+            since_best += 1
+            if patience is not None and since_best >= patience:
+                break
+    if bar is not None:
+        bar.close()
+    tuned = apply_theta(objective.scenario, objective.tunables, theta)
+    tuned = jax.tree_util.tree_map(lambda x: x, tuned)
+    return TuneResult(scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables))

@@ -1,0 +1,246 @@
+"""nmp_jax._scenario: TOML reading/writing, validation errors naming their key."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+
+import nmp_jax as nj
+from helpers import ABAR, CBAR, adaptive_scenario, simulate_scenario
+
+NAN, INF = float("nan"), float("inf")
+
+
+def _not_hurwitz(A) -> bool:
+    return bool(np.max(np.linalg.eigvals(np.asarray(A, float)).real) >= 0)
+
+
+def _abar_first_order(Ac, bc, cc, dc):
+    """Abar of (4) for the paper's model (28) under a first-order controller, by hand."""
+    return np.array([[-2.0 - dc, -1.0, cc], [2.0, 1.0, 0.0], [-bc, 0.0, Ac]])
+
+
+NO_COMP = {"enabled": False}
+# an observer gain that destabilises Abar - K Cbar (checked below with numpy)
+BAD_K = [[-5.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+
+# (id, data, expected key, a fragment of the message)
+BAD_DICTS = [
+    ("unknown-section", {"plnt": {"xi_xi": -2.0}}, "plnt", "unknown section"),
+    ("unknown-key", {"network": {"Fgain": 1.0}}, "network.Fgain", "unknown key"),
+    ("section-not-table", {"network": 3}, "network", "table"),
+    ("type-float", {"simulation": {"t1": "long"}}, "simulation.t1", "number"),
+    ("type-int", {"network": {"hidden": 2.5}}, "network.hidden", "integer"),
+    ("type-bool", {"network": {"enabled": 1}}, "network.enabled", "true or false"),
+    ("type-str", {"command": {"kind": 3}}, "command.kind", "string"),
+    ("type-matrix", {"network": {"N0": "abc"}}, "network.N0", "matrix"),
+    ("ragged-matrix", {"network": {"N0": [[1.0, 2.0], [3.0]]}}, "network.N0", "matrix"),
+    ("matrix-given-vector", {"network": {"N0": [1.0, 2.0]}}, "network.N0", "2-D"),
+    ("shape-K", {"observer": {"K": [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, "observer.K", "(6, 5)"),
+    ("shape-K-nocomp", {"observer": {"K": [[1.0]]}, "compensator": NO_COMP}, "observer.K", "(3, 2)"),
+    ("shape-Q", {"lyapunov": {"Q": np.eye(3).tolist()}}, "lyapunov.Q", "(6, 6)"),
+    ("shape-N0", {"network": {"N0": np.zeros((5, 10)).tolist()}}, "network.N0", "(6, 10)"),
+    ("shape-M0", {"network": {"M0": [0.0] * 10}}, "network.M0", "11"),
+    ("nan-float", {"network": {"F": NAN}}, "network.F", "finite"),
+    ("inf-float", {"simulation": {"t1": INF}}, "simulation.t1", "finite"),
+    ("-inf-plant", {"plant": {"xi_z1": -INF}}, "plant.xi_z1", "finite"),
+    ("nan-matrix", {"observer": {"K": [[NAN, 0.0], [0.0, 0.0], [0.0, 0.0]]}, "compensator": NO_COMP}, "observer.K", "finite"),
+    ("F-zero", {"network": {"F": 0.0}}, "network.F", "> 0"),
+    ("F-negative", {"network": {"F": -1.0}}, "network.F", "> 0"),
+    ("G-zero", {"network": {"G": 0.0}}, "network.G", "> 0"),
+    ("G-negative", {"network": {"G": -3.0}}, "network.G", "> 0"),
+    ("k-negative", {"network": {"k": -0.1}}, "network.k", ">= 0"),
+    ("delay-not-multiple", {"network": {"delay": 0.015}}, "network.delay", "multiple"),
+    ("delay-below-Ts", {"network": {"delay": 0.004}}, "network.delay", "multiple"),
+    ("delay-vs-sample-period", {"simulation": {"sample_period": 0.03}}, "network.delay", "multiple"),
+    ("window-below-order", {"network": {"window": 2}}, "network.window", "plant order"),
+    ("t1-zero", {"simulation": {"t1": 0.0}}, "simulation.t1", "> 0"),
+    ("t1-negative", {"simulation": {"t1": -1.0}}, "simulation.t1", "> 0"),
+    ("Q-negative", {"lyapunov": {"Q": (-np.eye(3)).tolist()}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("Q-indefinite", {"lyapunov": {"Q": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("Q-nonsymmetric", {"lyapunov": {"Q": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("observer-K-unstable", {"observer": {"K": BAD_K}, "compensator": NO_COMP}, "observer.K", "Hurwitz"),
+    ("observer-speed-one", {"observer": {"speed": 1.0}}, "observer.speed", "!= 1"),
+]  # fmt: skip
+
+# controllers that do not stabilise the design model (Abar not Hurwitz, checked below)
+BAD_CONTROLLERS = [
+    ("tf-wrong-sign", {"controller": {"num": [1.0, 1.0], "den": [1.0, 2.6]}}, (-2.6, 1.0, -1.6, 1.0)),
+    ("ss-wrong-dc", {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": 1.0}}, (-2.6, 1.0, 1.6, 1.0)),
+    ("ss-unstable-Ac", {"controller": {"Ac": [[0.5]], "bc": [0.0], "cc": [0.0], "dc": -1.0}}, (0.5, 0.0, 0.0, -1.0)),
+]
+
+
+@pytest.mark.parametrize("name,data,key,fragment", BAD_DICTS, ids=[c[0] for c in BAD_DICTS])
+def test_bad_dict_raises_naming_the_key(name, data, key, fragment):
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.scenario_from_dict(data)
+    assert info.value.key == key
+    assert str(info.value).startswith(key + ":")
+    assert fragment in str(info.value)
+
+
+def test_bad_observer_gain_is_really_bad():
+    # the independent check behind "observer-K-unstable"
+    assert _not_hurwitz(ABAR - np.asarray(BAD_K) @ CBAR)
+
+
+@pytest.mark.parametrize("name,data,acbd", BAD_CONTROLLERS, ids=[c[0] for c in BAD_CONTROLLERS])
+def test_destabilising_controller_raises(name, data, acbd):
+    assert _not_hurwitz(_abar_first_order(*acbd))  # independent: the design is really bad
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.scenario_from_dict(data)
+    assert info.value.key == "controller" and "Hurwitz" in str(info.value)
+
+
+def test_paper_controller_passes():
+    assert not _not_hurwitz(_abar_first_order(-2.6, 1.0, 1.6, -1.0))
+    s = nj.scenario_from_dict({"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": -1.0}})
+    np.testing.assert_allclose(np.asarray(s.controller.cc), [1.6])
+
+
+# explicit compensator A = 1 (unstable), B = c = d = 0: L = diag(Abar, 1), not Hurwitz
+UNSTABLE_COMP = {"A": [[1.0]], "B": [[0.0, 0.0]], "c": [0.0], "d": [0.0, 0.0]}
+
+
+def test_unstable_compensator_with_stabilising_explicit_K_names_compensator():
+    # K acts on the x_dc measurement only: A - K C = diag(Abar, 1 - 5) is Hurwitz
+    K = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 5.0]]
+    L = np.block([[ABAR, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    C = np.block([[CBAR, np.zeros((2, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    assert _not_hurwitz(L) and not _not_hurwitz(L - np.asarray(K) @ C)
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.scenario_from_dict({"compensator": UNSTABLE_COMP, "observer": {"K": K}})
+    assert info.value.key.startswith("compensator") and "L of (26) is not Hurwitz" in str(info.value)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="library bug: design_checks tests the observer (designed from L) before L "
+    "itself, so an unstable explicit compensator is reported as 'observer.speed: A - K C "
+    "is not Hurwitz' instead of naming the compensator",
+)
+def test_unstable_compensator_names_compensator():
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.scenario_from_dict({"compensator": UNSTABLE_COMP})
+    assert info.value.key.startswith("compensator"), str(info.value)
+
+
+@pytest.mark.xfail(strict=True, reason="library bug: an out-of-range init_seed escapes as a raw OverflowError")
+def test_huge_init_seed_raises_scenario_error():
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.scenario_from_dict({"network": {"init_seed": 2**40}})
+    assert info.value.key == "network.init_seed"
+
+
+@pytest.mark.parametrize(
+    "text",
+    ["[network\nF = 1.0", "[network]\nF = = 2.0", 'x = "unterminated', "[network]\nF = 1.0\nF = 2.0"],
+    ids=["bad-header", "bad-value", "unterminated-string", "duplicate-key"],
+)
+def test_malformed_toml(text):
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.loads_scenario(text, source="bad.toml")
+    assert info.value.key == "bad.toml" and "malformed TOML" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "text,key",
+    [("[network]\nG = inf\n", "network.G"), ("[network]\nk = nan\n", "network.k"), ("[simulation]\nt1 = 0.0\n", "simulation.t1")],
+)
+def test_toml_bad_values(text, key):
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.loads_scenario(text)
+    assert info.value.key == key
+
+
+def test_missing_file_names_the_path(tmp_path):
+    path = tmp_path / "nope.toml"
+    with pytest.raises(nj.ScenarioError) as info:
+        nj.load_scenario(path)
+    assert info.value.key == str(path)
+
+
+def test_empty_dict_is_the_paper_default():
+    s = nj.scenario_from_dict({})
+    d = nj.Scenario()
+    assert nj.scenario_to_dict(s) == nj.scenario_to_dict(d)
+    assert s.network.F == 10.0 and s.observer.variant == "known_input" and s.simulation.t1 == 90.0
+
+
+def test_example_file_loads():
+    import importlib.resources
+
+    path = importlib.resources.files("nmp_jax") / "examples" / "cdc2002.toml"
+    s = nj.load_scenario(path)
+    assert nj.scenario_to_dict(s) == nj.scenario_to_dict(nj.Scenario())
+
+
+# -- round trips -------------------------------------------------------------------------
+
+
+def _non_default_adaptive():
+    return adaptive_scenario(
+        network={"F": 7.0, "G": 3.0, "k": 0.05, "init_scale": 0.3, "init_seed": 4},
+        observer={"speed": 2.5},
+        compensator={"lqr_R": 0.5, "ltr_q": 5.0},
+        command=nj.Command("square", 0.8, 20.0),
+        plant={"z1_z1z2sq": 0.2, "xi_z2": -0.4},
+        plant_x0=np.array([0.1, -0.2, 0.05]),
+    )
+
+
+def test_toml_round_trip_same_simulation(tmp_path):
+    s = _non_default_adaptive()
+    text = nj.scenario_to_toml(s)
+    s2 = nj.loads_scenario(text)
+    assert nj.scenario_to_dict(s2) == nj.scenario_to_dict(s)
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    s3 = nj.load_scenario(path)
+    r, r2, r3 = (simulate_scenario(x) for x in (s, s2, s3))
+    assert r.status_name == "finished"
+    for name in nj.Result.ARRAYS + ("M_final", "N_final"):
+        np.testing.assert_array_equal(np.asarray(getattr(r2, name)), np.asarray(getattr(r, name)), err_msg=name)
+        np.testing.assert_array_equal(np.asarray(getattr(r3, name)), np.asarray(getattr(r, name)), err_msg=name)
+    # and the non-default numbers did matter
+    r_default = simulate_scenario(adaptive_scenario())
+    assert np.max(np.abs(np.asarray(r.y) - np.asarray(r_default.y))) > 1e-2
+
+
+def test_toml_round_trip_explicit_matrices():
+    rng = np.random.default_rng(0)
+    # a stabilising observer gain from scipy's pole placement
+    K = scipy.signal.place_poles(ABAR.T, CBAR.T, [-2.0, -3.0, -4.0]).gain_matrix.T
+    data = {
+        "network": {"N0": rng.uniform(-1, 1, (6, 4)).tolist(), "M0": rng.uniform(-1, 1, 5).tolist(), "hidden": 4},
+        "observer": {"K": K.tolist(), "variant": "printed"},
+        "lyapunov": {"Q": [[2.0, 0.1, 0.0], [0.1, 1.0, 0.0], [0.0, 0.0, 3.0]]},
+        "compensator": {"enabled": False},
+        "command": {"kind": "sine", "amplitude": 0.25, "period": 7.5},
+        "simulation": {"t1": 12.5, "solver": "tsit5", "adaptive": True, "rtol": 1e-7, "save_every": 5},
+    }
+    s = nj.scenario_from_dict(data)
+    d = nj.scenario_to_dict(s)
+    for section, table in data.items():
+        for k, v in table.items():
+            got = d[section][k]
+            if isinstance(v, float):
+                assert math.isclose(got, v, rel_tol=0, abs_tol=0), (section, k)
+            else:
+                np.testing.assert_array_equal(np.asarray(got), np.asarray(v), err_msg=f"{section}.{k}")
+    s2 = nj.loads_scenario(nj.scenario_to_toml(s))
+    assert nj.scenario_to_dict(s2) == d
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="library bug: scenario_to_dict writes the default disturbance times/limits as inf, "
+    "which scenario_from_dict (documented as its inverse) rejects as non-finite",
+)
+def test_dict_round_trip_of_default():
+    d = nj.scenario_to_dict(nj.Scenario())
+    assert nj.scenario_to_dict(nj.scenario_from_dict(d)) == d
