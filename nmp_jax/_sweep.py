@@ -333,6 +333,7 @@ def sweep(
     traces: int | None = None,
     devices: Sequence[jax.Device] | None = None,
     progress: bool = True,
+    first_index: int = 0,
 ) -> SweepResult:
     """Run a paired Monte Carlo sweep.
 
@@ -360,6 +361,9 @@ def sweep(
         Devices to shard chunks over (default: all of ``jax.devices()``).
     progress
         Show a tqdm bar (runs done, runs per second, ETA).
+    first_index
+        Index of the first draw (draws ``first_index, first_index + 1, ...``): held-out
+        evaluations use indices disjoint from a training batch. Not with grids.
 
     Returns
     -------
@@ -367,6 +371,8 @@ def sweep(
     """
     perturbations = list(default_perturbations(scenario) if perturbations is None else perturbations)
     plan = make_plan(scenario, perturbations, n)
+    if first_index and plan.grids:
+        raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
     chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
@@ -378,7 +384,7 @@ def sweep(
         out = Path(out)
         chunk_dir = out / "chunks"
         chunk_dir.mkdir(parents=True, exist_ok=True)
-        fp = _fingerprint(scenario, perturbations, n, key, chunk_size, traces)
+        fp = _fingerprint(scenario, perturbations, n, (key, first_index), chunk_size, traces)
         manifest = out / "sweep.json"
         if manifest.exists() and resume:
             old = json.loads(manifest.read_text())
@@ -414,10 +420,10 @@ def sweep(
                     bar.update(stop - start)
                 continue
             idx = np.arange(start, start + chunk_size)
-            idx = np.minimum(idx, R - 1)  # pad the last chunk; padded rows dropped below
+            idx = first_index + np.minimum(idx, R - 1)  # pad the last chunk; dropped below
             res = fn(jax.device_put(jnp.asarray(idx), sharding))
             res = {k: np.asarray(v)[: stop - start] for k, v in res.items()}
-            res["index"] = np.arange(start, stop)
+            res["index"] = first_index + np.arange(start, stop)
             res["variant"] = np.full(stop - start, vi)
             parts.append(res)
             if path is not None:

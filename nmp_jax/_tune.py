@@ -414,3 +414,60 @@ def tune(
     tuned = apply_theta(objective.scenario, objective.tunables, theta)
     tuned = jax.tree_util.tree_map(lambda x: x, tuned)
     return TuneResult(scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables))
+
+
+# -- honest evaluation ------------------------------------------------------------------
+
+
+def evaluate_heldout(
+    default: Scenario,
+    tuned: Scenario,
+    perturbations: Sequence[Perturbation],
+    n: int,
+    *,
+    key: int = 0,
+    first_index: int,
+    training_indices: Sequence[int] = (),
+    chunk_size: int = 256,
+) -> dict[str, Any]:
+    """Compare the tuned and the default scenario on held-out draws.
+
+    Both are run (with the NN) on the same draws ``first_index .. first_index + n - 1``,
+    which must be disjoint from ``training_indices``; the result reports the RMS error,
+    bounded-run rate and the paired improvement.
+    """
+    from ._sweep import sweep, wilson_interval
+
+    held = set(range(first_index, first_index + n))
+    overlap = held & set(int(i) for i in training_indices)
+    if overlap:
+        raise ValueError(f"held-out draws overlap the training draws: {sorted(overlap)[:5]}")
+    res = {
+        name: sweep(sc, perturbations, n, key, chunk_size=chunk_size, progress=False, first_index=first_index)
+        for name, sc in (("default", default), ("tuned", tuned))
+    }
+    assert np.array_equal(res["default"].runs["params"], res["tuned"].runs["params"])
+    out: dict[str, Any] = {"n": n, "draw_indices": [first_index, first_index + n - 1]}
+    ok = {}
+    for name, r in res.items():
+        status = r.runs["nn_status"]
+        ok[name] = status == Status.FINISHED
+        rms = r.runs["nn_rms_error"][ok[name]]
+        nb = int(ok[name].sum())
+        out[name] = {
+            "bounded": nb,
+            "bounded_rate": nb / n,
+            "bounded_rate_ci95": list(wilson_interval(nb, n)),
+            "rms_error_median": float(np.median(rms)) if rms.size else None,
+            "rms_error_mean": float(np.mean(rms)) if rms.size else None,
+        }
+    both = ok["default"] & ok["tuned"]
+    rd, rt = res["default"].runs["nn_rms_error"][both], res["tuned"].runs["nn_rms_error"][both]
+    rel = (rd - rt) / rd
+    out["paired"] = {
+        "both_bounded": int(both.sum()),
+        "tuned_better_fraction": float(np.mean(rt < rd)) if both.any() else None,
+        "relative_rms_improvement_median": float(np.median(rel)) if both.any() else None,
+        "relative_rms_improvement_mean": float(np.mean(rel)) if both.any() else None,
+    }
+    return out

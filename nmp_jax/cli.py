@@ -1,4 +1,4 @@
-"""Command line: ``nmp-jax simulate | reproduce | sweep``.
+"""Command line: ``nmp-jax simulate | reproduce | sweep | tune``.
 
 Errors in the input are printed as one line naming the key, with exit status 2; no
 traceback.
@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import time
+import dataclasses
 from dataclasses import replace
 from pathlib import Path
 
@@ -179,6 +180,77 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    import jax
+    import optax
+
+    import nmp_jax as nj
+    from nmp_jax import plots
+    from nmp_jax._sweep import default_perturbations, load_sweep_file
+    from nmp_jax._tune import ALIASES, LossWeights, Objective, initial_theta, resolve_tunables, sensitivity, tune, evaluate_heldout
+
+    scenario = _load(args.config)
+    names = [p.strip() for p in args.params.split(",") if p.strip()]
+    tuned_in, tunables = resolve_tunables(scenario, names)
+    perturbations = load_sweep_file(args.sweep)[0] if args.sweep else default_perturbations(scenario)
+    weights = LossWeights(ise=args.w_ise, itae=args.w_itae, effort=args.w_effort, weight_norm=args.w_weights)
+    objective = Objective(
+        tuned_in, tuple(tunables), weights, tuple(perturbations), batch=args.batch,
+        robust=args.robust, alpha=args.alpha, key=args.seed, checkpoints=args.checkpoints,
+    )  # fmt: skip
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report: dict = {"params": names}
+    if args.sensitivity:
+        candidates = [a for a in ALIASES if a != "amplitude"]
+        ok = []
+        for a in candidates:
+            try:
+                resolve_tunables(tuned_in, [a])
+                ok.append(a)
+            except nj.ScenarioError:
+                pass
+        sc_all, tun_all = resolve_tunables(tuned_in, ok)
+        obj_all = dataclasses.replace(objective, scenario=sc_all, tunables=tuple(tun_all))
+        report["sensitivity_abs_dloss_dtheta"] = sensitivity(obj_all, initial_theta(sc_all, tun_all))
+        print("sensitivity |d loss / d theta| (theta = log of positive gains):")
+        for k, v in sorted(report["sensitivity_abs_dloss_dtheta"].items(), key=lambda kv: -kv[1]):
+            print(f"  {k:22s} {v:.4g}")
+    result = tune(
+        objective, steps=args.steps, optimizer=optax.adam(args.lr), patience=args.patience,
+        out=out, resume=not args.no_resume, progress=not args.no_progress,
+    )  # fmt: skip
+    tuned = result.scenario
+    (out / "tuned.toml").write_text(nj.scenario_to_toml(tuned))
+    plots.tuning_loss(result.history).savefig(out / "loss.png", dpi=120)
+    before, after = nj.run(tuned_in), nj.run(tuned)
+    plots.output_response({"default": before, "tuned": after}, title="Before and after tuning").savefig(out / "responses.png", dpi=120)
+    report |= {
+        "initial_loss": result.history["loss"][0],
+        "final_loss": float(objective(result.theta)),
+        "steps": len(result.history["loss"]),
+        "initial_params": result.history["params"][0],
+        "tuned_params": nj._tune.parameter_values(result.tunables, result.theta),
+        "nominal_scenario_rms": {"default": float(nj.tracking_rms(before)), "tuned": float(nj.tracking_rms(after))},
+    }
+    if args.heldout:
+        train = range(args.batch) if args.batch else ()
+        report["heldout"] = evaluate_heldout(
+            tuned_in, tuned, perturbations, args.heldout, key=args.seed,
+            first_index=max(args.batch, 1) + 10_000, training_indices=train,
+        )  # fmt: skip
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    print(f"loss {report['initial_loss']:.5g} -> {report['final_loss']:.5g} in {report['steps']} steps")
+    print("tuned:", json.dumps(report["tuned_params"]))
+    if "heldout" in report:
+        h = report["heldout"]
+        print(f"held-out ({h['n']} draws): median RMS default {h['default']['rms_error_median']}, tuned {h['tuned']['rms_error_median']}; "
+              f"bounded {h['default']['bounded']} vs {h['tuned']['bounded']}")
+    print(f"wrote {out / 'history.json'}, {out / 'tuned.toml'}, {out / 'report.json'}, {out / 'loss.png'}, {out / 'responses.png'}")
+    del jax
+    return 0
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nmp-jax",
@@ -206,6 +278,28 @@ def make_parser() -> argparse.ArgumentParser:
     w.add_argument("--no-resume", action="store_true", help="discard finished chunks in --out")
     w.add_argument("--no-progress", action="store_true", help="no progress bar")
     w.set_defaults(func=cmd_sweep)
+    t = sub.add_parser("tune", help="tune design parameters by gradient through the simulation")
+    t.add_argument("--config", help="scenario TOML (default: the paper's example)")
+    t.add_argument("--params", required=True, help="comma-separated: F,G,k,Q,speed,lqr_R,ltr_q,lqr_Q,slope,bias,init_scale or dotted paths")
+    t.add_argument("--batch", type=int, default=0, help="robust loss over this many perturbed draws (0: the scenario alone)")
+    t.add_argument("--sweep", help="sweep TOML giving the perturbations of the batch (default: the sweep default)")
+    t.add_argument("--robust", choices=("mean", "cvar"), default="mean")
+    t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
+    t.add_argument("--steps", type=int, default=30)
+    t.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (in theta)")
+    t.add_argument("--patience", type=int, default=10, help="early stopping patience")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--checkpoints", type=int, default=64, help="reverse-mode checkpoints")
+    t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
+    t.add_argument("--sensitivity", action="store_true", help="report |d loss/d theta| for every tunable parameter first")
+    t.add_argument("--w-ise", type=float, default=1.0)
+    t.add_argument("--w-itae", type=float, default=0.0)
+    t.add_argument("--w-effort", type=float, default=0.0)
+    t.add_argument("--w-weights", type=float, default=0.0)
+    t.add_argument("--out", required=True)
+    t.add_argument("--no-resume", action="store_true")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_tune)
     return p
 
 

@@ -235,3 +235,19 @@ def _edges(v) -> np.ndarray:
         return np.array([v[0] - 0.5, v[0] + 0.5])
     mid = 0.5 * (v[1:] + v[:-1])
     return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+
+
+# -- tuning ------------------------------------------------------------------------------
+
+
+def tuning_loss(history: Mapping[str, list], *, title: str = "Training loss"):
+    """The loss against the optimiser step."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(np.arange(len(history["loss"])), history["loss"], marker=".")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
