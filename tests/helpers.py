@@ -112,7 +112,9 @@ def paper_scenario(**overrides) -> nj.Scenario:
 build_jit = eqx.filter_jit(nj.build)
 
 
-def simulate_scenario(scenario: nj.Scenario, *, network_enabled: bool | None = None) -> nj.Result:
+def simulate_scenario(
+    scenario: nj.Scenario, *, network_enabled: bool | None = None
+) -> nj.Result:
     """``simulate(build(scenario))``, with a jit-compiled build."""
     loop = build_jit(scenario, network_enabled=network_enabled)
     return nj.simulate(loop, scenario.simulation)
@@ -197,12 +199,24 @@ class NominalLoopODE:
     d_dc: np.ndarray | None = None
 
     @classmethod
-    def from_loop(cls, loop: nj.ClosedLoop, command: Callable[[float], float]) -> NominalLoopODE:
+    def from_loop(
+        cls, loop: nj.ClosedLoop, command: Callable[[float], float]
+    ) -> NominalLoopODE:
         obs = loop.observer
-        kw = dict(command=command, obs_A=np.asarray(obs.A), obs_K=np.asarray(obs.K), obs_C=np.asarray(obs.C))
+        kw = dict(
+            command=command,
+            obs_A=np.asarray(obs.A),
+            obs_K=np.asarray(obs.K),
+            obs_C=np.asarray(obs.C),
+        )
         if loop.compensator is not None:
             c = loop.compensator
-            kw.update(A_dc=np.asarray(c.A_dc), B_dc=np.asarray(c.B_dc), c_dc=np.asarray(c.c_dc), d_dc=np.asarray(c.d_dc))
+            kw.update(
+                A_dc=np.asarray(c.A_dc),
+                B_dc=np.asarray(c.B_dc),
+                c_dc=np.asarray(c.c_dc),
+                d_dc=np.asarray(c.d_dc),
+            )
         return cls(**kw)
 
     @property
@@ -243,7 +257,19 @@ class NominalLoopODE:
         E = xl - np.array([x[0], x[1], xc[0]])  # (18)
         if self.nd:
             E = np.concatenate([E, xdc])
-        return dict(x=x.copy(), yc=yc, y=y, y_ref=y_ref, u=u, u_ec=u_ec, u_dc=u_dc, z=z, z_obs=z_obs, E=E, E_hat=E_hat)
+        return dict(
+            x=x.copy(),
+            yc=yc,
+            y=y,
+            y_ref=y_ref,
+            u=u,
+            u_ec=u_ec,
+            u_dc=u_dc,
+            z=z,
+            z_obs=z_obs,
+            E=E,
+            E_hat=E_hat,
+        )
 
     def __call__(self, t: float, w: np.ndarray) -> np.ndarray:
         x, xc, xl, E_hat, xdc = self.unpack(w)
@@ -258,7 +284,9 @@ class NominalLoopODE:
             parts.append(self.A_dc @ xdc + self.B_dc @ s["z"])
         return np.concatenate(parts)
 
-    def solve(self, plant_x0, t_eval, *, rtol=1e-10, atol=1e-12, method="DOP853", events=None) -> dict:
+    def solve(
+        self, plant_x0, t_eval, *, rtol=1e-10, atol=1e-12, method="DOP853", events=None
+    ) -> dict:
         """Integrate with ``scipy.integrate.solve_ivp``; signals at ``t_eval`` (arrays).
 
         With ``events`` the solution object is returned as ``out["sol"]``.
@@ -282,7 +310,9 @@ def reference_step_response(t, amplitude=1.0):
     y(t) = 1 - exp(-0.8 t) (cos 0.6 t + 3 sin 0.6 t).
     """
     t = np.asarray(t, float)
-    return amplitude * (1.0 - np.exp(-0.8 * t) * (np.cos(0.6 * t) + 3.0 * np.sin(0.6 * t)))
+    return amplitude * (
+        1.0 - np.exp(-0.8 * t) * (np.cos(0.6 * t) + 3.0 * np.sin(0.6 * t))
+    )
 
 
 def sorted_eigs(A) -> np.ndarray:
@@ -306,7 +336,9 @@ def loop_state(loop: nj.ClosedLoop, **parts) -> nj.LoopState:
     """``loop.initial_state()`` with some parts replaced (arrays)."""
     x = loop.initial_state()
     for name, value in parts.items():
-        x = eqx.tree_at(lambda s: getattr(s, name), x, jax.numpy.asarray(value, float))
+        x = eqx.tree_at(
+            lambda s, name=name: getattr(s, name), x, jax.numpy.asarray(value, float)
+        )
     return x
 
 

@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import build_jit, loop_state, paper_scenario
 
 import nmp_jax as nj
-from helpers import build_jit, loop_state, paper_scenario
 
 
 def delayed(seq: np.ndarray, k: int, lag: int) -> np.ndarray:
@@ -17,7 +17,9 @@ def delayed(seq: np.ndarray, k: int, lag: int) -> np.ndarray:
     return seq[k - lag] if k - lag >= 0 else np.zeros_like(seq[0])
 
 
-@pytest.mark.parametrize("length,count,stride", [(1, 1, 1), (5, 5, 1), (7, 3, 3), (41, 3, 20), (10, 2, 9)])
+@pytest.mark.parametrize(
+    "length,count,stride", [(1, 1, 1), (5, 5, 1), (7, 3, 3), (41, 3, 20), (10, 2, 9)]
+)
 def test_taps_are_delayed_samples(length, count, stride):
     rng = np.random.default_rng(length * 100 + stride)
     seq = rng.standard_normal((3 * length + 5, 2))
@@ -59,5 +61,12 @@ def test_network_input_eta_is_15():
     for k in range(K):
         x = loop_state(loop, plant=[y[k], 0.3, -0.2])  # y = xi, the first plant state
         buf, held = sample(jnp.asarray(k), buf, x, jnp.asarray(u[k]))
-        expected = [1.0, u[k], delayed(u, k, D), y[k], delayed(y, k, D), delayed(y, k, 2 * D)]
+        expected = [
+            1.0,
+            u[k],
+            delayed(u, k, D),
+            y[k],
+            delayed(y, k, D),
+            delayed(y, k, 2 * D),
+        ]
         np.testing.assert_array_equal(np.asarray(held.eta), expected)

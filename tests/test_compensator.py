@@ -8,8 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-
-import nmp_jax as nj
 from helpers import (
     ABAR,
     ADAPTIVE_M0,
@@ -25,6 +23,8 @@ from helpers import (
     sigmoid,
 )
 
+import nmp_jax as nj
+
 
 def scipy_lqr_ltr(A, b, C, lqr_Q, lqr_R, ltr_q):
     """LQR gain and LTR Kalman gain, from scipy's CARE."""
@@ -38,14 +38,27 @@ def scipy_lqr_ltr(A, b, C, lqr_Q, lqr_R, ltr_q):
 @pytest.mark.parametrize("lqr_R,ltr_q", [(1.0, 10.0), (0.3, 2.0), (5.0, 30.0)])
 def test_separation_principle(lqr_R, ltr_q):
     comp = nj.design_compensator(
-        jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), lqr_Q=jnp.eye(3), lqr_R=lqr_R, ltr_q=ltr_q
+        jnp.asarray(ABAR),
+        jnp.asarray(BBAR),
+        jnp.asarray(CBAR),
+        lqr_Q=jnp.eye(3),
+        lqr_R=lqr_R,
+        ltr_q=ltr_q,
     )
     K, Lf = scipy_lqr_ltr(ABAR, BBAR, CBAR, np.eye(3), lqr_R, ltr_q)
     np.testing.assert_allclose(np.asarray(comp.c_dc), -K, rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(np.asarray(comp.B_dc), Lf, rtol=1e-9, atol=1e-11)
-    L = np.asarray(nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp))
-    expected = np.r_[np.linalg.eigvals(ABAR - np.outer(BBAR, K)), np.linalg.eigvals(ABAR - Lf @ CBAR)]
-    assert match_multisets(np.linalg.eigvals(L), expected) < 1e-7 * np.abs(expected).max()
+    L = np.asarray(
+        nj.augmented_error_matrix(
+            jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp
+        )
+    )
+    expected = np.r_[
+        np.linalg.eigvals(ABAR - np.outer(BBAR, K)), np.linalg.eigvals(ABAR - Lf @ CBAR)
+    ]
+    assert (
+        match_multisets(np.linalg.eigvals(L), expected) < 1e-7 * np.abs(expected).max()
+    )
 
 
 def test_loop_uses_the_designed_compensator():
@@ -53,22 +66,49 @@ def test_loop_uses_the_designed_compensator():
     s = paper_scenario(compensator={"lqr_R": 0.5, "ltr_q": 4.0})
     loop = build_jit(s)
     K, Lf = scipy_lqr_ltr(ABAR, BBAR, CBAR, np.eye(3), 0.5, 4.0)
-    expected = np.r_[np.linalg.eigvals(ABAR - np.outer(BBAR, K)), np.linalg.eigvals(ABAR - Lf @ CBAR)]
-    assert match_multisets(np.linalg.eigvals(np.asarray(loop.observer.A)), expected) < 1e-7 * np.abs(expected).max()
+    expected = np.r_[
+        np.linalg.eigvals(ABAR - np.outer(BBAR, K)), np.linalg.eigvals(ABAR - Lf @ CBAR)
+    ]
+    assert (
+        match_multisets(np.linalg.eigvals(np.asarray(loop.observer.A)), expected)
+        < 1e-7 * np.abs(expected).max()
+    )
 
 
 def test_augmented_error_matrix_is_26():
     rng = np.random.default_rng(0)
-    n, p, nd = 3, 2, 4
-    Ad, Bd, c, d = rng.standard_normal((nd, nd)), rng.standard_normal((nd, p)), rng.standard_normal(nd), rng.standard_normal(p)
-    comp = nj.Compensator(A_dc=jnp.asarray(Ad), B_dc=jnp.asarray(Bd), c_dc=jnp.asarray(c), d_dc=jnp.asarray(d))
-    L = np.asarray(nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp))
-    expected = np.block([[ABAR + np.outer(BBAR, d @ CBAR), np.outer(BBAR, c)], [Bd @ CBAR, Ad]])
+    p, nd = 2, 4
+    Ad, Bd, c, d = (
+        rng.standard_normal((nd, nd)),
+        rng.standard_normal((nd, p)),
+        rng.standard_normal(nd),
+        rng.standard_normal(p),
+    )
+    comp = nj.Compensator(
+        A_dc=jnp.asarray(Ad),
+        B_dc=jnp.asarray(Bd),
+        c_dc=jnp.asarray(c),
+        d_dc=jnp.asarray(d),
+    )
+    L = np.asarray(
+        nj.augmented_error_matrix(
+            jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp
+        )
+    )
+    expected = np.block(
+        [[ABAR + np.outer(BBAR, d @ CBAR), np.outer(BBAR, c)], [Bd @ CBAR, Ad]]
+    )
     np.testing.assert_allclose(L, expected, rtol=1e-14, atol=1e-14)
     # and the compensator's own equations (24)
     x, z = rng.standard_normal(nd), rng.standard_normal(p)
-    np.testing.assert_allclose(np.asarray(comp.vector_field(jnp.asarray(x), jnp.asarray(z))), Ad @ x + Bd @ z, atol=1e-14)
-    assert float(comp.output(jnp.asarray(x), jnp.asarray(z))) == pytest.approx(c @ x + d @ z, abs=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(comp.vector_field(jnp.asarray(x), jnp.asarray(z))),
+        Ad @ x + Bd @ z,
+        atol=1e-14,
+    )
+    assert float(comp.output(jnp.asarray(x), jnp.asarray(z))) == pytest.approx(
+        c @ x + d @ z, abs=1e-14
+    )
 
 
 # -- the error dynamics of the assembled loop ------------------------------------------
@@ -82,14 +122,18 @@ def test_loop_error_dynamics_are_19_and_26(compensator):
     L is built by hand from the paper's Abar and the compensator's matrices; u_NN from
     NumPy; Delta1, Delta2 from the stated formulas. The command yc(t) must cancel.
     """
-    s = paper_scenario(compensator={"enabled": compensator}, network={"M0": ADAPTIVE_M0})
+    s = paper_scenario(
+        compensator={"enabled": compensator}, network={"M0": ADAPTIVE_M0}
+    )
     loop = build_jit(s)
     rng = np.random.default_rng(1)
     nd = 3 if compensator else 0
     if compensator:
         c = loop.compensator
         Ad, Bd, cd, dd = (np.asarray(m) for m in (c.A_dc, c.B_dc, c.c_dc, c.d_dc))
-        L = np.block([[ABAR + np.outer(BBAR, dd @ CBAR), np.outer(BBAR, cd)], [Bd @ CBAR, Ad]])
+        L = np.block(
+            [[ABAR + np.outer(BBAR, dd @ CBAR), np.outer(BBAR, cd)], [Bd @ CBAR, Ad]]
+        )
     else:
         L = ABAR
     b_a, B_a = np.r_[BBAR, np.zeros(nd)], np.r_[BZ, np.zeros(nd)]
@@ -106,9 +150,13 @@ def test_loop_error_dynamics_are_19_and_26(compensator):
             N=rng.uniform(-1, 1, x0.N.shape),
         )
         t = jnp.asarray(0.37 + trial)
-        _, held = loop.sample(jnp.asarray(5), loop.initial_buffer(), x, jnp.asarray(rng.uniform(-1, 1)))
+        _, held = loop.sample(
+            jnp.asarray(5), loop.initial_buffer(), x, jnp.asarray(rng.uniform(-1, 1))
+        )
         xdot = loop.vector_field(t, x, held)
-        E, Edot = jax.jvp(lambda x: loop.signals(t, x, held).E, (x,), (xdot,))
+        E, Edot = jax.jvp(
+            lambda x, t=t, held=held: loop.signals(t, x, held).E, (x,), (xdot,)
+        )
         E, Edot = np.asarray(E), np.asarray(Edot)
         xp = np.asarray(x.plant)
         eta = np.asarray(held.eta)

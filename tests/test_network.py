@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_fd, sigmoid
 
 import nmp_jax as nj
-from helpers import central_fd, sigmoid
 
 
 def np_sigma(N, eta, bias, slope):
@@ -44,14 +44,20 @@ def _random_case(rng, n_eta=6, n2=10, ne=6):
 
 
 @pytest.mark.parametrize("seed", range(4))
-@pytest.mark.parametrize("F,G,k,bias,slope", [(10.0, 10.0, 0.1, 1.0, 1.0), (2.5, 0.3, 0.0, 0.5, 2.0)])
+@pytest.mark.parametrize(
+    "F,G,k,bias,slope", [(10.0, 10.0, 0.1, 1.0, 1.0), (2.5, 0.3, 0.0, 0.5, 2.0)]
+)
 def test_weight_rates_match_numpy(seed, F, G, k, bias, slope):
     rng = np.random.default_rng(seed)
     c = _random_case(rng)
     net = nj.AdaptiveElement(hidden=10, bias=bias, slope=slope, F=F, G=G, k=k)
     Pb = c["P"] @ c["bbar"]
-    M_dot, N_dot = net.weight_rates(*(jnp.asarray(c[n]) for n in ("M", "N", "eta", "E_hat")), jnp.asarray(Pb))
-    M_ref, N_ref = np_weight_rates(c["M"], c["N"], c["eta"], c["E_hat"], c["P"], c["bbar"], F, G, k, bias, slope)
+    M_dot, N_dot = net.weight_rates(
+        *(jnp.asarray(c[n]) for n in ("M", "N", "eta", "E_hat")), jnp.asarray(Pb)
+    )
+    M_ref, N_ref = np_weight_rates(
+        c["M"], c["N"], c["eta"], c["E_hat"], c["P"], c["bbar"], F, G, k, bias, slope
+    )
     np.testing.assert_allclose(np.asarray(M_dot), M_ref, rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(np.asarray(N_dot), N_ref, rtol=1e-12, atol=1e-13)
 
@@ -62,7 +68,9 @@ def test_output_matches_numpy(seed):
     c = _random_case(rng)
     net = nj.AdaptiveElement(hidden=10, bias=0.7, slope=1.3)
     u = net.output(jnp.asarray(c["M"]), jnp.asarray(c["N"]), jnp.asarray(c["eta"]))
-    assert float(u) == pytest.approx(c["M"] @ np_sigma(c["N"], c["eta"], 0.7, 1.3), rel=1e-13)
+    assert float(u) == pytest.approx(
+        c["M"] @ np_sigma(c["N"], c["eta"], 0.7, 1.3), rel=1e-13
+    )
 
 
 def test_sigma_prime_vs_jacfwd_and_fd():

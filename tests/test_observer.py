@@ -6,20 +6,34 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from helpers import ADAPTIVE_M0, build_jit, paper_scenario
 
 import nmp_jax as nj
-from helpers import ADAPTIVE_M0, build_jit, paper_scenario
 
 
 @pytest.mark.parametrize("variant", ["printed", "known_input"])
 def test_observer_vector_field(variant):
     rng = np.random.default_rng(0)
     n, p = 6, 5
-    A, C, K = rng.standard_normal((n, n)), rng.standard_normal((p, n)), rng.standard_normal((n, p))
+    A, C, K = (
+        rng.standard_normal((n, n)),
+        rng.standard_normal((p, n)),
+        rng.standard_normal((n, p)),
+    )
     bbar = np.r_[1.0, np.zeros(n - 1)]
-    obs = nj.ErrorObserver(A=jnp.asarray(A), C=jnp.asarray(C), K=jnp.asarray(K), bbar=jnp.asarray(bbar), variant=variant)
+    obs = nj.ErrorObserver(
+        A=jnp.asarray(A),
+        C=jnp.asarray(C),
+        K=jnp.asarray(K),
+        bbar=jnp.asarray(bbar),
+        variant=variant,
+    )
     for _ in range(3):
-        E_hat, z, u_nn = rng.standard_normal(n), rng.standard_normal(p), rng.standard_normal()
+        E_hat, z, u_nn = (
+            rng.standard_normal(n),
+            rng.standard_normal(p),
+            rng.standard_normal(),
+        )
         expected = A @ E_hat + K @ (z - C @ E_hat)  # (21)
         if variant == "known_input":
             expected = expected + bbar * u_nn
@@ -29,7 +43,9 @@ def test_observer_vector_field(variant):
 
 def test_unknown_variant_rejected():
     with pytest.raises(ValueError, match="variant"):
-        nj.ErrorObserver(A=jnp.eye(1), C=jnp.eye(1), K=jnp.eye(1), bbar=jnp.ones(1), variant="kalman")
+        nj.ErrorObserver(
+            A=jnp.eye(1), C=jnp.eye(1), K=jnp.eye(1), bbar=jnp.ones(1), variant="kalman"
+        )
 
 
 def test_paper_observer_poles_three_times_faster():
@@ -44,7 +60,10 @@ def test_paper_observer_poles_three_times_faster():
         assert A.shape == ((6, 6) if comp else (3, 3))
         ev = np.linalg.eigvals(A)
         assert np.all(ev.real < 0)
-        assert match_multisets(np.linalg.eigvals(A - K @ C), 3.0 * ev) < 1e-8 * np.abs(ev).max()
+        assert (
+            match_multisets(np.linalg.eigvals(A - K @ C), 3.0 * ev)
+            < 1e-8 * np.abs(ev).max()
+        )
 
 
 # -- in the loop: plant = design model, so Delta1 = Delta2 = 0 ---------------------------
@@ -60,7 +79,12 @@ def matched_loop_runs():
     """Plant = design model, NN on with M0 != 0 (so u_NN != 0 and E != 0)."""
     out = {}
     for name, x0 in (("x0=0", np.zeros(2)), ("x0!=0", np.array([0.4, -0.3]))):
-        s = paper_scenario(plant=_design_model_plant(), t1=3.0, plant_x0=x0, network={"M0": ADAPTIVE_M0})
+        s = paper_scenario(
+            plant=_design_model_plant(),
+            t1=3.0,
+            plant_x0=x0,
+            network={"M0": ADAPTIVE_M0},
+        )
         loop = build_jit(s)
         out[name] = (loop, nj.simulate(loop, s.simulation))
     return out
@@ -82,7 +106,9 @@ def test_known_input_observer_error_decays_as_matrix_exponential(matched_loop_ru
     Acl = np.asarray(o.A) - np.asarray(o.K) @ np.asarray(o.C)
     e = np.asarray(r.E) - np.asarray(r.E_hat)
     e0 = e[0]
-    np.testing.assert_allclose(e0[:2], [-0.4, 0.3], atol=0)  # E(0) = x_l(0) - [xi; z] = -x0
+    np.testing.assert_allclose(
+        e0[:2], [-0.4, 0.3], atol=0
+    )  # E(0) = x_l(0) - [xi; z] = -x0
     t = np.asarray(r.t)
     expected = np.array([scipy.linalg.expm(Acl * tk) @ e0 for tk in t])
     # rk4 at h = 0.01 on the fastest observer pole (about -29, h lambda = 0.29)

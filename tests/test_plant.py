@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import central_fd, match_multisets, plant27
 
 import nmp_jax as nj
-from helpers import central_fd, match_multisets, plant27
 
 
 def test_cdc2002_plant_vector_field_is_27():
@@ -35,14 +35,21 @@ def test_cdc2002_plant_xi_powers(p1, p2):
             0.9 * z1 + 0.1 * z1 * z2**2 + 1.7 * xi**p1,
             -3 * z2 + z1 + xi**p2,
         ]
-        np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), expected, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(
+            np.asarray(p.vector_field(jnp.asarray(x), u)),
+            expected,
+            rtol=1e-13,
+            atol=1e-13,
+        )
 
 
 def test_cdc2002_plant_coefficients_are_parameters():
     p = nj.CDC2002Plant(xi_xi=-1.0, z1_z1z2sq=0.0, z2_xi=0.5, xi_u=2.0)
     x, u = np.array([0.5, -1.0, 2.0]), 0.3
     expected = [-0.5 + 0.9 - 1.0 + 0.6, -0.9 + 0.85, -6.0 - 1.0 + 0.25]
-    np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14)
+    np.testing.assert_allclose(
+        np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14
+    )
 
 
 def test_zero_dynamics_are_non_minimum_phase():
@@ -57,7 +64,9 @@ def test_zero_dynamics_are_non_minimum_phase():
 def test_plant_jacobian_autodiff_vs_fd():
     p = nj.CDC2002Plant()
     x0, u0 = np.array([0.4, -0.7, 1.2]), 0.5
-    J_ad = np.asarray(jax.jacfwd(lambda x: p.vector_field(x, jnp.asarray(u0)))(jnp.asarray(x0)))
+    J_ad = np.asarray(
+        jax.jacfwd(lambda x: p.vector_field(x, jnp.asarray(u0)))(jnp.asarray(x0))
+    )
     J_fd = central_fd(lambda x: plant27(x, u0), x0, 1e-6).T
     np.testing.assert_allclose(J_ad, J_fd, rtol=1e-8, atol=1e-9)
 
@@ -70,7 +79,11 @@ def test_linear_normal_form_plant_equals_design_model():
     rng = np.random.default_rng(1)
     for _ in range(5):
         x, u = rng.standard_normal(2), rng.standard_normal()
-        np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), A @ x + np.r_[u, 0.0], atol=1e-14)
+        np.testing.assert_allclose(
+            np.asarray(p.vector_field(jnp.asarray(x), u)),
+            A @ x + np.r_[u, 0.0],
+            atol=1e-14,
+        )
 
 
 def test_linear_normal_form_plant_relative_degree_2_with_extra_modes():
@@ -81,5 +94,12 @@ def test_linear_normal_form_plant_relative_degree_2_with_extra_modes():
     assert p.relative_degree == 2 and p.order == 4
     x1, x2, z, w = x = np.array([0.3, -0.2, 0.7, -1.1])
     u = 0.6
-    expected = [x2, 2.0 * z + 0.25 * w - x1 - 3.0 * x2 + 4.0 * u, -z + 0.5 * x1, -5.0 * w + 1.5 * x1]
-    np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14)
+    expected = [
+        x2,
+        2.0 * z + 0.25 * w - x1 - 3.0 * x2 + 4.0 * u,
+        -z + 0.5 * x1,
+        -5.0 * w + 1.5 * x1,
+    ]
+    np.testing.assert_allclose(
+        np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14
+    )

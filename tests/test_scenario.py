@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import numpy as np
 import pytest
 import scipy.signal
+from helpers import ABAR, CBAR, adaptive_scenario, simulate_scenario
 
 import nmp_jax as nj
-from helpers import ABAR, CBAR, adaptive_scenario, simulate_scenario
 
 NAN, INF = float("nan"), float("inf")
 
@@ -68,13 +69,27 @@ BAD_DICTS = [
 
 # controllers that do not stabilise the design model (Abar not Hurwitz, checked below)
 BAD_CONTROLLERS = [
-    ("tf-wrong-sign", {"controller": {"num": [1.0, 1.0], "den": [1.0, 2.6]}}, (-2.6, 1.0, -1.6, 1.0)),
-    ("ss-wrong-dc", {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": 1.0}}, (-2.6, 1.0, 1.6, 1.0)),
-    ("ss-unstable-Ac", {"controller": {"Ac": [[0.5]], "bc": [0.0], "cc": [0.0], "dc": -1.0}}, (0.5, 0.0, 0.0, -1.0)),
+    (
+        "tf-wrong-sign",
+        {"controller": {"num": [1.0, 1.0], "den": [1.0, 2.6]}},
+        (-2.6, 1.0, -1.6, 1.0),
+    ),
+    (
+        "ss-wrong-dc",
+        {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": 1.0}},
+        (-2.6, 1.0, 1.6, 1.0),
+    ),
+    (
+        "ss-unstable-Ac",
+        {"controller": {"Ac": [[0.5]], "bc": [0.0], "cc": [0.0], "dc": -1.0}},
+        (0.5, 0.0, 0.0, -1.0),
+    ),
 ]
 
 
-@pytest.mark.parametrize("name,data,key,fragment", BAD_DICTS, ids=[c[0] for c in BAD_DICTS])
+@pytest.mark.parametrize(
+    "name,data,key,fragment", BAD_DICTS, ids=[c[0] for c in BAD_DICTS]
+)
 def test_bad_dict_raises_naming_the_key(name, data, key, fragment):
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict(data)
@@ -88,9 +103,13 @@ def test_bad_observer_gain_is_really_bad():
     assert _not_hurwitz(ABAR - np.asarray(BAD_K) @ CBAR)
 
 
-@pytest.mark.parametrize("name,data,acbd", BAD_CONTROLLERS, ids=[c[0] for c in BAD_CONTROLLERS])
+@pytest.mark.parametrize(
+    "name,data,acbd", BAD_CONTROLLERS, ids=[c[0] for c in BAD_CONTROLLERS]
+)
 def test_destabilising_controller_raises(name, data, acbd):
-    assert _not_hurwitz(_abar_first_order(*acbd))  # independent: the design is really bad
+    assert _not_hurwitz(
+        _abar_first_order(*acbd)
+    )  # independent: the design is really bad
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict(data)
     assert info.value.key == "controller" and "Hurwitz" in str(info.value)
@@ -98,7 +117,9 @@ def test_destabilising_controller_raises(name, data, acbd):
 
 def test_paper_controller_passes():
     assert not _not_hurwitz(_abar_first_order(-2.6, 1.0, 1.6, -1.0))
-    s = nj.scenario_from_dict({"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": -1.0}})
+    s = nj.scenario_from_dict(
+        {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": -1.0}}
+    )
     np.testing.assert_allclose(np.asarray(s.controller.cc), [1.6])
 
 
@@ -114,7 +135,9 @@ def test_unstable_compensator_with_stabilising_explicit_K_names_compensator():
     assert _not_hurwitz(L) and not _not_hurwitz(L - np.asarray(K) @ C)
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict({"compensator": UNSTABLE_COMP, "observer": {"K": K}})
-    assert info.value.key.startswith("compensator") and "L of (26) is not Hurwitz" in str(info.value)
+    assert info.value.key.startswith(
+        "compensator"
+    ) and "L of (26) is not Hurwitz" in str(info.value)
 
 
 @pytest.mark.xfail(
@@ -129,7 +152,10 @@ def test_unstable_compensator_names_compensator():
     assert info.value.key.startswith("compensator"), str(info.value)
 
 
-@pytest.mark.xfail(strict=True, reason="library bug: an out-of-range init_seed escapes as a raw OverflowError")
+@pytest.mark.xfail(
+    strict=True,
+    reason="library bug: an out-of-range init_seed escapes as a raw OverflowError",
+)
 def test_huge_init_seed_raises_scenario_error():
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict({"network": {"init_seed": 2**40}})
@@ -138,7 +164,12 @@ def test_huge_init_seed_raises_scenario_error():
 
 @pytest.mark.parametrize(
     "text",
-    ["[network\nF = 1.0", "[network]\nF = = 2.0", 'x = "unterminated', "[network]\nF = 1.0\nF = 2.0"],
+    [
+        "[network\nF = 1.0",
+        "[network]\nF = = 2.0",
+        'x = "unterminated',
+        "[network]\nF = 1.0\nF = 2.0",
+    ],
     ids=["bad-header", "bad-value", "unterminated-string", "duplicate-key"],
 )
 def test_malformed_toml(text):
@@ -149,7 +180,11 @@ def test_malformed_toml(text):
 
 @pytest.mark.parametrize(
     "text,key",
-    [("[network]\nG = inf\n", "network.G"), ("[network]\nk = nan\n", "network.k"), ("[simulation]\nt1 = 0.0\n", "simulation.t1")],
+    [
+        ("[network]\nG = inf\n", "network.G"),
+        ("[network]\nk = nan\n", "network.k"),
+        ("[simulation]\nt1 = 0.0\n", "simulation.t1"),
+    ],
 )
 def test_toml_bad_values(text, key):
     with pytest.raises(nj.ScenarioError) as info:
@@ -168,7 +203,11 @@ def test_empty_dict_is_the_paper_default():
     s = nj.scenario_from_dict({})
     d = nj.Scenario()
     assert nj.scenario_to_dict(s) == nj.scenario_to_dict(d)
-    assert s.network.F == 10.0 and s.observer.variant == "known_input" and s.simulation.t1 == 90.0
+    assert (
+        s.network.F == 10.0
+        and s.observer.variant == "known_input"
+        and s.simulation.t1 == 90.0
+    )
 
 
 def test_example_file_loads():
@@ -204,10 +243,18 @@ def test_toml_round_trip_same_simulation(tmp_path):
     r, r2, r3 = (simulate_scenario(x) for x in (s, s2, s3))
     assert r.status_name == "finished"
     for name in nj.Result.ARRAYS + ("M_final", "N_final"):
-        np.testing.assert_array_equal(np.asarray(getattr(r2, name)), np.asarray(getattr(r, name)), err_msg=name)
-        np.testing.assert_array_equal(np.asarray(getattr(r3, name)), np.asarray(getattr(r, name)), err_msg=name)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(r2, name)), np.asarray(getattr(r, name)), err_msg=name
+        )
+        np.testing.assert_array_equal(
+            np.asarray(getattr(r3, name)), np.asarray(getattr(r, name)), err_msg=name
+        )
     # and the non-default numbers did matter
-    r_default = simulate_scenario(adaptive_scenario())
+    r_default = simulate_scenario(
+        eqx.tree_at(
+            lambda s: (s.network.F, s.network.G, s.network.k), s, (10.0, 10.0, 0.1)
+        )
+    )
     assert np.max(np.abs(np.asarray(r.y) - np.asarray(r_default.y))) > 1e-2
 
 
@@ -216,12 +263,22 @@ def test_toml_round_trip_explicit_matrices():
     # a stabilising observer gain from scipy's pole placement
     K = scipy.signal.place_poles(ABAR.T, CBAR.T, [-2.0, -3.0, -4.0]).gain_matrix.T
     data = {
-        "network": {"N0": rng.uniform(-1, 1, (6, 4)).tolist(), "M0": rng.uniform(-1, 1, 5).tolist(), "hidden": 4},
+        "network": {
+            "N0": rng.uniform(-1, 1, (6, 4)).tolist(),
+            "M0": rng.uniform(-1, 1, 5).tolist(),
+            "hidden": 4,
+        },
         "observer": {"K": K.tolist(), "variant": "printed"},
         "lyapunov": {"Q": [[2.0, 0.1, 0.0], [0.1, 1.0, 0.0], [0.0, 0.0, 3.0]]},
         "compensator": {"enabled": False},
         "command": {"kind": "sine", "amplitude": 0.25, "period": 7.5},
-        "simulation": {"t1": 12.5, "solver": "tsit5", "adaptive": True, "rtol": 1e-7, "save_every": 5},
+        "simulation": {
+            "t1": 12.5,
+            "solver": "tsit5",
+            "adaptive": True,
+            "rtol": 1e-7,
+            "save_every": 5,
+        },
     }
     s = nj.scenario_from_dict(data)
     d = nj.scenario_to_dict(s)
@@ -231,7 +288,9 @@ def test_toml_round_trip_explicit_matrices():
             if isinstance(v, float):
                 assert math.isclose(got, v, rel_tol=0, abs_tol=0), (section, k)
             else:
-                np.testing.assert_array_equal(np.asarray(got), np.asarray(v), err_msg=f"{section}.{k}")
+                np.testing.assert_array_equal(
+                    np.asarray(got), np.asarray(v), err_msg=f"{section}.{k}"
+                )
     s2 = nj.loads_scenario(nj.scenario_to_toml(s))
     assert nj.scenario_to_dict(s2) == d
 

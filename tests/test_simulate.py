@@ -8,8 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-import nmp_jax as nj
 from helpers import (
     ADAPTIVE_M0,
     ADAPTIVE_T1,
@@ -28,6 +26,8 @@ from helpers import (
     sine_command,
 )
 
+import nmp_jax as nj
+
 # ======================================================================================
 # 4. The loop without the network against scipy.integrate.solve_ivp
 # ======================================================================================
@@ -36,7 +36,9 @@ NOMINAL_CASES = {
     # compensator on: the LTR observer has a pole near -29, so rk4 needs h = Ts/4
     "compensator-rk4": dict(compensator=True, substeps=4),
     "no-compensator-rk4": dict(compensator=False, substeps=1),
-    "compensator-tsit5-adaptive": dict(compensator=True, solver="tsit5", adaptive=True, rtol=1e-10, atol=1e-12),
+    "compensator-tsit5-adaptive": dict(
+        compensator=True, solver="tsit5", adaptive=True, rtol=1e-10, atol=1e-12
+    ),
 }
 
 
@@ -46,15 +48,25 @@ def test_nominal_loop_matches_solve_ivp(case):
     r = simulate_scenario(s)
     assert r.status_name == "finished"
     t = np.asarray(r.t)
-    np.testing.assert_allclose(t, TS * np.arange(round(NOMINAL_T1 / TS) + 1), atol=1e-12)
+    np.testing.assert_allclose(
+        t, TS * np.arange(round(NOMINAL_T1 / TS) + 1), atol=1e-12
+    )
     ode = NominalLoopODE.from_loop(build_jit(s), sine_command())
     ref = ode.solve(X0, t, rtol=1e-10, atol=1e-12)
     for name in ("yc", "y", "y_ref", "u", "u_dc", "E", "E_hat"):
         got = np.asarray(getattr(r, name))
-        np.testing.assert_allclose(got, ref[name].reshape(got.shape), rtol=0, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(
+            got, ref[name].reshape(got.shape), rtol=0, atol=1e-6, err_msg=name
+        )
     # the recorded uncertainties are the stated formulas along the trajectory
-    np.testing.assert_allclose(np.asarray(r.delta1), [delta1_formula(x) for x in ref["x"]], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(r.delta2).reshape(-1), [delta2_formula(x) for x in ref["x"]], atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(r.delta1), [delta1_formula(x) for x in ref["x"]], atol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.asarray(r.delta2).reshape(-1),
+        [delta2_formula(x) for x in ref["x"]],
+        atol=1e-6,
+    )
     # and the network stays silent
     np.testing.assert_array_equal(np.asarray(r.u_nn), 0.0)
     # the run is non-trivial: the plant does not track (no NN), y moves by O(1)
@@ -99,9 +111,15 @@ def test_matched_plant_weights_decay_by_sigma_modification(matched_run):
     s, loop, r = matched_run
     G, k = float(s.network.G), float(s.network.k)
     np.testing.assert_allclose(np.asarray(r.M_final), 0.0, atol=1e-14)
-    np.testing.assert_allclose(np.asarray(r.N_final), np.asarray(loop.N0) * np.exp(-G * k * LINEAR_T1), rtol=1e-8)
+    np.testing.assert_allclose(
+        np.asarray(r.N_final),
+        np.asarray(loop.N0) * np.exp(-G * k * LINEAR_T1),
+        rtol=1e-8,
+    )
     norm_N0 = np.linalg.norm(np.asarray(loop.N0))
-    np.testing.assert_allclose(np.asarray(r.norm_N), norm_N0 * np.exp(-G * k * np.asarray(r.t)), rtol=1e-8)
+    np.testing.assert_allclose(
+        np.asarray(r.norm_N), norm_N0 * np.exp(-G * k * np.asarray(r.t)), rtol=1e-8
+    )
 
 
 # ======================================================================================
@@ -116,7 +134,9 @@ def convergence_reference():
     s = nominal_scenario(compensator=False, sample_period=CONV_TS)
     loop = build_jit(s)
     t = CONV_TS * np.arange(round(NOMINAL_T1 / CONV_TS) + 1)
-    ref = NominalLoopODE.from_loop(loop, sine_command()).solve(X0, t, rtol=1e-13, atol=1e-15)
+    ref = NominalLoopODE.from_loop(loop, sine_command()).solve(
+        X0, t, rtol=1e-13, atol=1e-15
+    )
     return loop, ref
 
 
@@ -146,11 +166,27 @@ def test_convergence_order(convergence_reference, solver, order):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("solver,order", [("midpoint", 2), ("ralston", 2), ("bosh3", 3)])
+@pytest.mark.parametrize(
+    "solver,order", [("midpoint", 2), ("ralston", 2), ("bosh3", 3)]
+)
 def test_convergence_order_more_solvers(convergence_reference, solver, order):
     loop, ref = convergence_reference
     errs, p = _observed_orders(loop, ref, solver, (1, 2, 4))
     assert abs(p[-1] - order) < 0.2, (errs, p)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="library issue: on fixed steps the implicit solvers get diffrax.VeryChord with "
+    "the default rtol=1e-6/atol=1e-8 and report 'Nonlinear solve diverged' at the first "
+    "step of the nominal loop (plain diffrax.diffeqsolve on the same vector field does "
+    "the same), so kvaerno3 cannot run the paper's loop with default settings",
+)
+def test_implicit_solver_runs_nominal_loop_with_defaults(convergence_reference):
+    loop, ref = convergence_reference
+    r = nj.simulate(loop, nj.SimulationConfig(t1=NOMINAL_T1, solver="kvaerno3"))
+    assert r.status_name == "finished"
+    assert _error(r, ref) < 1e-4  # third order at h = 0.04
 
 
 # ======================================================================================
@@ -182,7 +218,9 @@ def test_vmap_equals_loop_of_single_runs():
 def test_jit_equals_eager():
     s = adaptive_scenario(network={"M0": ADAPTIVE_M0})
     loop = build_jit(s)
-    jitted = nj.simulate(loop, s.simulation)  # t1 = 5, compiled (shared with other tests)
+    jitted = nj.simulate(
+        loop, s.simulation
+    )  # t1 = 5, compiled (shared with other tests)
     short = nj.SimulationConfig(t1=0.03)
     with jax.disable_jit():
         eager = nj.simulate(loop, short)
@@ -201,7 +239,9 @@ def test_jit_equals_eager():
 
 
 def _with_gains(s, p):
-    return eqx.tree_at(lambda s: (s.network.F, s.network.G, s.network.k), s, (p[0], p[1], p[2]))
+    return eqx.tree_at(
+        lambda s: (s.network.F, s.network.G, s.network.k), s, (p[0], p[1], p[2])
+    )
 
 
 def test_gradient_of_tracking_loss_matches_finite_differences():
@@ -279,7 +319,9 @@ def test_large_command_finite_time_escape_matches_solve_ivp():
         return np.max(np.abs(w)) - 1e6
 
     crossing.terminal = True
-    sol = ode.solve(X0, [0.0, NOMINAL_T1], events=crossing, rtol=1e-10, atol=1e-10)["sol"]
+    sol = ode.solve(X0, [0.0, NOMINAL_T1], events=crossing, rtol=1e-10, atol=1e-10)[
+        "sol"
+    ]
     (t_cross,) = sol.t_events[0]
     # the sampler checks at t_k: the first sample instant at or after the crossing
     assert t_cross <= t_div + 1e-9 and t_div - t_cross < 2 * TS + 1e-9, (t_cross, t_div)
@@ -303,4 +345,9 @@ def test_save_every_keeps_every_nth_sample():
     sub = simulate_scenario(s10)
     np.testing.assert_allclose(np.asarray(sub.t), np.asarray(full.t)[::10], atol=1e-12)
     for name in ("y", "y_ref", "u", "E", "E_hat"):
-        np.testing.assert_allclose(np.asarray(getattr(sub, name)), np.asarray(getattr(full, name))[::10], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(
+            np.asarray(getattr(sub, name)),
+            np.asarray(getattr(full, name))[::10],
+            rtol=1e-12,
+            atol=1e-14,
+        )

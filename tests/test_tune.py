@@ -1,0 +1,183 @@
+"""Gradient tuning: gradients against central finite differences, forward vs reverse,
+divergence, a short tuning run, held-out evaluation and resume."""
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import nmp_jax as nj
+from nmp_jax._sweep import Perturbation
+from nmp_jax._tune import (
+    LossWeights,
+    Objective,
+    cvar,
+    evaluate_heldout,
+    gradient,
+    initial_theta,
+    resolve_tunables,
+    tune,
+)
+
+ALL = ["F", "G", "k", "Q", "speed", "lqr_R", "ltr_q", "lqr_Q", "slope", "bias", "init_scale"]
+
+
+def scenario(t1=10.0, **observer):
+    sc = nj.Scenario()
+    sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=t1))
+    if observer:
+        sc = dataclasses.replace(sc, observer=dataclasses.replace(sc.observer, **observer))
+    return sc
+
+
+def richardson_fd(f, theta, path, index, h):
+    """Central difference with one Richardson step (error O(h^4))."""
+
+    def at(delta):
+        t = dict(theta)
+        flat = t[path].reshape(-1)
+        t[path] = flat.at[index].add(delta).reshape(t[path].shape)
+        return float(f(t))
+
+    d1 = (at(h) - at(-h)) / (2 * h)
+    d2 = (at(h / 2) - at(-h / 2)) / h
+    return (4 * d2 - d1) / 3
+
+
+@pytest.fixture(scope="module")
+def all_params():
+    # 10 s: long enough for the weights to move (|M| grows from 0 to ~1e-2)
+    sc, tun = resolve_tunables(scenario(10.0), ALL)
+    obj = Objective(sc, tuple(tun), LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0), checkpoints=16)
+    theta = initial_theta(sc, tun)
+    loss, grad = jax.jit(jax.value_and_grad(obj))(theta)
+    return obj, theta, loss, grad
+
+
+def test_every_tunable_gradient_matches_finite_differences(all_params):
+    obj, theta, loss, grad = all_params
+    f = jax.jit(obj)
+    assert np.isfinite(float(loss))
+    checked = 0
+    for path, g in grad.items():
+        g = np.asarray(g).reshape(-1)
+        for i in range(g.size):
+            fd = richardson_fd(f, theta, path, i, h=1e-3)
+            scale = max(abs(fd), 1e-3 * float(np.max(np.abs(np.concatenate([np.ravel(v) for v in grad.values()])))))
+            assert abs(g[i] - fd) <= 1e-5 * scale, (path, i, g[i], fd)
+            checked += 1
+    assert checked == sum(np.size(v) for v in theta.values()) >= 11
+
+
+def test_adaptation_matters_on_the_gradient_horizon(all_params):
+    # the network's gains have a nonzero effect: the loss moves when F does
+    obj, theta, _, grad = all_params
+    assert abs(float(grad["network.F"])) > 1e-6
+    r = nj.run(obj.scenario)
+    assert float(jnp.linalg.norm(r.M_final)) > 1e-3
+
+
+def test_forward_and_reverse_mode_agree():
+    sc, tun = resolve_tunables(scenario(5.0), ["F", "speed", "lqr_R"])
+    obj = Objective(sc, tuple(tun), checkpoints=None)
+    theta = initial_theta(sc, tun)
+    l_rev, g_rev = gradient(obj, theta, mode="reverse")
+    l_fwd, g_fwd = gradient(obj, theta, mode="forward")
+    obj_ckpt = dataclasses.replace(obj, checkpoints=8)
+    l_ck, g_ck = gradient(obj_ckpt, theta, mode="reverse")
+    np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
+    for k in g_rev:
+        np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-9)
+        np.testing.assert_allclose(g_ck[k], g_rev[k], rtol=1e-9)
+    with pytest.raises(ValueError, match="checkpoints=None"):
+        gradient(obj_ckpt, theta, mode="forward")
+
+
+def test_diverging_configuration_gives_finite_loss_and_gradient():
+    # the printed observer (21) diverges in the example (README)
+    sc, tun = resolve_tunables(scenario(6.0, variant="printed"), ["F", "G", "k", "speed"])
+    obj = Objective(sc, tuple(tun), checkpoints=16)
+    theta = initial_theta(sc, tun)
+    r = nj.run(sc)
+    assert r.status_name == "diverged"
+    loss, g = jax.value_and_grad(obj)(theta)
+    assert np.isfinite(float(loss))
+    # the penalty is there: at least divergence * (1 - t_div / t1)
+    assert float(loss) >= 100.0 * (1 - float(r.t_diverged) / 6.0)
+    for v in g.values():
+        assert np.all(np.isfinite(np.asarray(v)))
+
+
+def test_short_tuning_run_lowers_the_loss(tmp_path):
+    sc, tun = resolve_tunables(scenario(10.0), ["F", "G", "k", "speed"])
+    obj = Objective(sc, tuple(tun), checkpoints=16)
+    res = tune(obj, steps=5, optimizer=optax.adam(0.1), out=tmp_path, progress=False)
+    first, last = res.history["loss"][0], float(obj(res.theta))
+    assert last < first
+    # the tuned scenario is the tuned theta, and writes a TOML that loads back
+    back = nj.loads_scenario(nj.scenario_to_toml(res.scenario))
+    np.testing.assert_allclose(float(back.observer.speed), float(jnp.exp(res.theta["observer.speed"])), rtol=1e-12)
+
+
+def test_interrupted_tuning_resumes_without_loss(tmp_path):
+    sc, tun = resolve_tunables(scenario(3.0), ["F", "speed"])
+    obj = Objective(sc, tuple(tun), checkpoints=None)
+    whole = tune(obj, steps=4, patience=None, out=tmp_path / "whole", progress=False)
+    tune(obj, steps=2, patience=None, out=tmp_path / "part", progress=False)  # "killed" after 2
+    resumed = tune(obj, steps=4, patience=None, out=tmp_path / "part", progress=False)
+    assert resumed.history["loss"] == whole.history["loss"]
+    for k in whole.theta:
+        np.testing.assert_array_equal(resumed.theta[k], whole.theta[k])
+
+
+def test_robust_batch_and_heldout_are_disjoint():
+    perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
+    sc, tun = resolve_tunables(scenario(3.0), ["F"])
+    obj = Objective(sc, tuple(tun), perturbations=tuple(perts), batch=4, robust="cvar", alpha=0.5, checkpoints=None)
+    theta = initial_theta(sc, tun)
+    # the robust loss is the mean of the worst half of the four training draws
+    plan = nj._sweep.make_plan(sc, perts, 4)
+    key = jax.random.PRNGKey(0)
+    singles = [float(obj.run_loss(nj._sweep.perturbed(sc, plan, i, key)[0])) for i in range(4)]
+    np.testing.assert_allclose(float(obj(theta)), np.mean(sorted(singles)[-2:]), rtol=1e-12)
+    tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
+    with pytest.raises(ValueError, match="overlap"):
+        evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
+    ev = evaluate_heldout(sc, tuned, perts, 4, first_index=4, training_indices=range(4))
+    train_amps = np.array([float(nj._sweep.perturbed(sc, plan, i, key)[1][0]) for i in range(4)])
+    held = nj._sweep.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
+    assert not set(np.round(train_amps, 12)) & set(np.round(held, 12))
+    assert ev["n"] == 4 and ev["draw_indices"] == [4, 7]
+
+
+def test_cvar_closed_form():
+    x = jnp.array([3.0, 1.0, 4.0, 1.0, 5.0, 9.0, 2.0, 6.0])
+    assert float(cvar(x, 0.25)) == pytest.approx((9 + 6) / 2)
+    assert float(cvar(x, 1.0)) == pytest.approx(float(jnp.mean(x)))
+
+
+@pytest.mark.parametrize(
+    "overrides,name,match",
+    [
+        ({}, "network.init_seed", "integer seed"),
+        ({}, "hidden", "no such parameter"),
+        ({}, "network.hidden", "structural"),
+        ({"observer_K": True}, "speed", "explicit observer.K"),
+        ({"compensator_off": True}, "lqr_R", "compensator is off"),
+        ({}, "command.kind", "no such parameter|not a numeric"),
+    ],
+)
+def test_untunable_parameters_are_named(overrides, name, match):
+    sc = scenario(2.0)
+    if overrides.get("observer_K"):
+        loop = nj.build(sc)
+        sc = dataclasses.replace(sc, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K)))
+    if overrides.get("compensator_off"):
+        sc = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, enabled=False))
+    with pytest.raises(nj.ScenarioError, match=match) as e:
+        resolve_tunables(sc, [name])
+    assert name in str(e.value)
