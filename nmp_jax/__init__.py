@@ -53,5 +53,10 @@ from ._simulate import simulate as simulate
 from ._solvers import RK4 as RK4
 from ._solvers import SOLVERS as SOLVERS
 from ._solvers import make_solver as make_solver
+from ._control import controller_from_control as controller_from_control
+from ._control import design_from_control as design_from_control
+from ._control import design_model_from_control as design_model_from_control
+from ._control import design_model_from_transfer_function as design_model_from_transfer_function
+from ._control import to_control as to_control
 
 __version__ = "0.1.0"

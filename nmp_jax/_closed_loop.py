@@ -215,15 +215,18 @@ class ClosedLoop(eqx.Module):
                 "stabilise the design model",
             ),
             (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
-            (
-                is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
-                "observer: A - K C is not Hurwitz; the observer gain K is not stabilising",
-            ),
         ]
         if self.compensator is not None:
+            # before the observer check: the observer is designed from L
             checks.append(
                 (is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz")
             )
+        checks.append(
+            (
+                is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
+                "observer: A - K C is not Hurwitz; the observer gain K is not stabilising",
+            )
+        )
         return checks
 
 

@@ -389,9 +389,13 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     Ts = sim.pop("sample_period", 0.01)
     try:
         simulation = SimulationConfig(**sim)
-        simulation.num_samples(Ts)
     except ValueError as e:
         raise ScenarioError("simulation", str(e)) from None
+    try:
+        simulation.num_samples(Ts)
+    except ValueError as e:
+        key = "simulation.save_every" if "save_every" in str(e) else "simulation.t1"
+        raise ScenarioError(key, str(e)) from None
 
     # -- command
     if "kind" in cmd:
@@ -464,6 +468,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     for k in ("delay", "slope"):
         if k in net:
             _require(f"network.{k}", net[k] > 0, f"must be > 0, got {net[k]}")
+    for k, tbl, sec in (("init_seed", net, "network"), ("noise_seed", None, "disturbance")):
+        if tbl is not None and k in tbl:
+            _require(f"{sec}.{k}", 0 <= tbl[k] < 2**31, f"must lie in [0, 2**31), got {tbl[k]}")
     if "init_scale" in net:
         _require("network.init_scale", net["init_scale"] >= 0, f"must be >= 0, got {net['init_scale']}")
     network = NetworkConfig(**net)
@@ -496,6 +503,8 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     # -- disturbance and fault
     if "noise_std" in dist:
         _require("disturbance.noise_std", dist["noise_std"] >= 0, f"must be >= 0, got {dist['noise_std']}")
+    if "noise_seed" in dist:
+        _require("disturbance.noise_seed", 0 <= dist["noise_seed"] < 2**31, f"must lie in [0, 2**31), got {dist['noise_seed']}")
     if "saturation" in dist:
         _require("disturbance.saturation", dist["saturation"] > 0, f"must be > 0, got {dist['saturation']}")
     disturbance = DisturbanceConfig(**dist)
@@ -662,7 +671,7 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
     for k in ("lqr_Q", "A", "B", "c", "d"):
         if getattr(s.compensator, k) is not None:
             out["compensator"][k] = num(getattr(s.compensator, k))
-    return out
+    return {section: _drop_infinite(table) for section, table in out.items()}
 
 
 def _drop_infinite(table: dict[str, Any]) -> dict[str, Any]:
@@ -689,6 +698,6 @@ def scenario_to_toml(scenario: Scenario) -> str:
     lines = []
     for section, table in scenario_to_dict(scenario).items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in _drop_infinite(table).items()]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
         lines.append("")
     return "\n".join(lines)

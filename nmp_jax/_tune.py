@@ -19,6 +19,7 @@ from typing import Any, Literal
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -221,9 +222,11 @@ def parameter_values(tunables: Sequence[Tunable], theta: dict[str, jax.Array]) -
 # -- the objective ----------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class Objective:
+class Objective(eqx.Module):
     """What is minimised: the loss of the scenario, or a robust loss over a batch.
+
+    A pytree: its arrays (the scenario's numbers) are traced, the rest is static, so
+    objectives that differ only in numbers share one compiled gradient.
 
     Parameters
     ----------
@@ -248,14 +251,14 @@ class Objective:
     """
 
     scenario: Scenario
-    tunables: tuple[Tunable, ...]
-    weights: LossWeights = LossWeights()
-    perturbations: tuple[Perturbation, ...] = ()
-    batch: int = 0
-    robust: Literal["mean", "cvar"] = "mean"
-    alpha: float = 0.2
-    key: int = 0
-    checkpoints: int | None = 64
+    tunables: tuple[Tunable, ...] = eqx.field(static=True)
+    weights: LossWeights = eqx.field(default=LossWeights(), static=True)
+    perturbations: tuple[Perturbation, ...] = eqx.field(default=(), static=True)
+    batch: int = eqx.field(default=0, static=True)
+    robust: Literal["mean", "cvar"] = eqx.field(default="mean", static=True)
+    alpha: float = eqx.field(default=0.2, static=True)
+    key: int = eqx.field(default=0, static=True)
+    checkpoints: int | None = eqx.field(default=64, static=True)
 
     def _config(self):
         sim = self.scenario.simulation
@@ -276,17 +279,33 @@ class Objective:
         return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
 
 
-def gradient(objective: Objective, theta: dict[str, jax.Array], *, mode: Literal["reverse", "forward"] = "reverse"):
-    """``(loss, d loss / d theta)``. ``forward`` mode (for a handful of parameters)
-    needs ``checkpoints = None`` (the checkpointed scan has no forward-mode rule)."""
-    if mode == "reverse":
-        return jax.value_and_grad(objective)(theta)
-    if objective.checkpoints is not None:
-        raise ValueError("forward mode needs `checkpoints=None` in the Objective")
+@eqx.filter_jit
+def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
+    """The objective at ``theta``, jit-compiled (shared by objectives of one structure)."""
+    return objective(theta)
+
+
+@eqx.filter_jit
+def _reverse(objective, theta):
+    return jax.value_and_grad(lambda th: objective(th))(theta)
+
+
+@eqx.filter_jit
+def _forward(objective, theta):
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
     f = lambda v: objective(unravel(v))
-    jac = jax.jacfwd(f)(flat)
-    return f(flat), unravel(jac)
+    return f(flat), unravel(jax.jacfwd(f)(flat))
+
+
+def gradient(objective: Objective, theta: dict[str, jax.Array], *, mode: Literal["reverse", "forward"] = "reverse"):
+    """``(loss, d loss / d theta)``, jit-compiled. ``forward`` mode (for a handful of
+    parameters) needs ``checkpoints = None`` (the checkpointed scan has no
+    forward-mode rule)."""
+    if mode == "reverse":
+        return _reverse(objective, theta)
+    if objective.checkpoints is not None:
+        raise ValueError("forward mode needs `checkpoints=None` in the Objective")
+    return _forward(objective, theta)
 
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
@@ -297,6 +316,16 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
 
 
 # -- the optimiser loop -----------------------------------------------------------------
+
+
+@eqx.filter_jit
+def _tune_step(objective, optimizer, theta, opt_state):
+    loss, g = jax.value_and_grad(lambda th: objective(th))(theta)
+    # a diverged run has a finite loss by construction; guard the update anyway
+    g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
+    updates, opt_state = optimizer.update(g, opt_state, theta)
+    gnorm = optax.tree.norm(g)
+    return optax.apply_updates(theta, updates), opt_state, loss, gnorm
 
 
 @dataclasses.dataclass
@@ -367,14 +396,8 @@ def tune(
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
             history = json.loads((out / "history.json").read_text())
 
-    @eqx.filter_jit
     def step(theta, opt_state):
-        loss, g = jax.value_and_grad(objective)(theta)
-        # a diverged run has a finite loss by construction; guard the update anyway
-        g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
-        updates, opt_state = optimizer.update(g, opt_state, theta)
-        gnorm = optax.global_norm(g)
-        return optax.apply_updates(theta, updates), opt_state, loss, gnorm
+        return _tune_step(objective, optimizer, theta, opt_state)
 
     bar = None
     if progress:
@@ -412,7 +435,6 @@ def tune(
     if bar is not None:
         bar.close()
     tuned = apply_theta(objective.scenario, objective.tunables, theta)
-    tuned = jax.tree_util.tree_map(lambda x: x, tuned)
     return TuneResult(scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables))
 
 

@@ -187,7 +187,7 @@ def cmd_tune(args) -> int:
     import nmp_jax as nj
     from nmp_jax import plots
     from nmp_jax._sweep import default_perturbations, load_sweep_file
-    from nmp_jax._tune import ALIASES, LossWeights, Objective, initial_theta, resolve_tunables, sensitivity, tune, evaluate_heldout
+    from nmp_jax._tune import ALIASES, LossWeights, Objective, evaluate_heldout, initial_theta, resolve_tunables, sensitivity, tune, value
 
     scenario = _load(args.config)
     names = [p.strip() for p in args.params.split(",") if p.strip()]
@@ -227,7 +227,7 @@ def cmd_tune(args) -> int:
     plots.output_response({"default": before, "tuned": after}, title="Before and after tuning").savefig(out / "responses.png", dpi=120)
     report |= {
         "initial_loss": result.history["loss"][0],
-        "final_loss": float(objective(result.theta)),
+        "final_loss": float(value(objective, result.theta)),
         "steps": len(result.history["loss"]),
         "initial_params": result.history["params"][0],
         "tuned_params": nj._tune.parameter_values(result.tunables, result.theta),

@@ -140,22 +140,12 @@ def test_unstable_compensator_with_stabilising_explicit_K_names_compensator():
     ) and "L of (26) is not Hurwitz" in str(info.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: design_checks tests the observer (designed from L) before L "
-    "itself, so an unstable explicit compensator is reported as 'observer.speed: A - K C "
-    "is not Hurwitz' instead of naming the compensator",
-)
 def test_unstable_compensator_names_compensator():
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict({"compensator": UNSTABLE_COMP})
     assert info.value.key.startswith("compensator"), str(info.value)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: an out-of-range init_seed escapes as a raw OverflowError",
-)
 def test_huge_init_seed_raises_scenario_error():
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict({"network": {"init_seed": 2**40}})
@@ -295,11 +285,6 @@ def test_toml_round_trip_explicit_matrices():
     assert nj.scenario_to_dict(s2) == d
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: scenario_to_dict writes the default disturbance times/limits as inf, "
-    "which scenario_from_dict (documented as its inverse) rejects as non-finite",
-)
 def test_dict_round_trip_of_default():
     d = nj.scenario_to_dict(nj.Scenario())
     assert nj.scenario_to_dict(nj.scenario_from_dict(d)) == d

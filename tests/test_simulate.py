@@ -175,18 +175,24 @@ def test_convergence_order_more_solvers(convergence_reference, solver, order):
     assert abs(p[-1] - order) < 0.2, (errs, p)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library issue: on fixed steps the implicit solvers get diffrax.VeryChord with "
-    "the default rtol=1e-6/atol=1e-8 and report 'Nonlinear solve diverged' at the first "
-    "step of the nominal loop (plain diffrax.diffeqsolve on the same vector field does "
-    "the same), so kvaerno3 cannot run the paper's loop with default settings",
-)
-def test_implicit_solver_runs_nominal_loop_with_defaults(convergence_reference):
+def test_implicit_solver_runs_nominal_loop_adaptively(convergence_reference):
+    # diffrax's implicit solvers are made for adaptive steps: a step whose Newton solve
+    # fails is retried smaller. On the paper's loop from a nonzero state that is needed.
     loop, ref = convergence_reference
-    r = nj.simulate(loop, nj.SimulationConfig(t1=NOMINAL_T1, solver="kvaerno3"))
+    cfg = nj.SimulationConfig(t1=NOMINAL_T1, solver="kvaerno3", adaptive=True, rtol=1e-8, atol=1e-10)
+    r = nj.simulate(loop, cfg)
     assert r.status_name == "finished"
-    assert _error(r, ref) < 1e-4  # third order at h = 0.04
+    assert _error(r, ref) < 1e-6
+
+
+def test_fixed_step_implicit_failure_is_reported_not_garbage(convergence_reference):
+    # On fixed steps the same solve fails at the first step (the PID controller above
+    # needed steps of ~5e-4 there); the run says so instead of returning garbage.
+    loop, _ = convergence_reference
+    r = nj.simulate(loop, nj.SimulationConfig(t1=NOMINAL_T1, solver="kvaerno3"))
+    assert r.status_name == "solver_failure"
+    assert float(r.t_diverged) == pytest.approx(CONV_TS)
+    assert np.all(np.isnan(np.asarray(r.y)[1:]))
 
 
 # ======================================================================================

@@ -21,6 +21,7 @@ from nmp_jax._tune import (
     initial_theta,
     resolve_tunables,
     tune,
+    value,
 )
 
 ALL = ["F", "G", "k", "Q", "speed", "lqr_R", "ltr_q", "lqr_Q", "slope", "bias", "init_scale"]
@@ -54,13 +55,13 @@ def all_params():
     sc, tun = resolve_tunables(scenario(10.0), ALL)
     obj = Objective(sc, tuple(tun), LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0), checkpoints=16)
     theta = initial_theta(sc, tun)
-    loss, grad = jax.jit(jax.value_and_grad(obj))(theta)
+    loss, grad = gradient(obj, theta)
     return obj, theta, loss, grad
 
 
 def test_every_tunable_gradient_matches_finite_differences(all_params):
     obj, theta, loss, grad = all_params
-    f = jax.jit(obj)
+    f = lambda th: value(obj, th)
     assert np.isfinite(float(loss))
     checked = 0
     for path, g in grad.items():
@@ -104,7 +105,7 @@ def test_diverging_configuration_gives_finite_loss_and_gradient():
     theta = initial_theta(sc, tun)
     r = nj.run(sc)
     assert r.status_name == "diverged"
-    loss, g = jax.value_and_grad(obj)(theta)
+    loss, g = gradient(obj, theta)
     assert np.isfinite(float(loss))
     # the penalty is there: at least divergence * (1 - t_div / t1)
     assert float(loss) >= 100.0 * (1 - float(r.t_diverged) / 6.0)
@@ -116,7 +117,7 @@ def test_short_tuning_run_lowers_the_loss(tmp_path):
     sc, tun = resolve_tunables(scenario(10.0), ["F", "G", "k", "speed"])
     obj = Objective(sc, tuple(tun), checkpoints=16)
     res = tune(obj, steps=5, optimizer=optax.adam(0.1), out=tmp_path, progress=False)
-    first, last = res.history["loss"][0], float(obj(res.theta))
+    first, last = res.history["loss"][0], float(value(obj, res.theta))
     assert last < first
     # the tuned scenario is the tuned theta, and writes a TOML that loads back
     back = nj.loads_scenario(nj.scenario_to_toml(res.scenario))
@@ -143,7 +144,7 @@ def test_robust_batch_and_heldout_are_disjoint():
     plan = nj._sweep.make_plan(sc, perts, 4)
     key = jax.random.PRNGKey(0)
     singles = [float(obj.run_loss(nj._sweep.perturbed(sc, plan, i, key)[0])) for i in range(4)]
-    np.testing.assert_allclose(float(obj(theta)), np.mean(sorted(singles)[-2:]), rtol=1e-12)
+    np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-12)
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
