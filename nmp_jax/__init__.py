@@ -33,6 +33,8 @@ from ._plant import AbstractPlant as AbstractPlant
 from ._plant import CDC2002Plant as CDC2002Plant
 from ._plant import LinearNormalFormPlant as LinearNormalFormPlant
 from ._scenario import CompensatorConfig as CompensatorConfig
+from ._scenario import DisturbanceConfig as DisturbanceConfig
+from ._scenario import FaultConfig as FaultConfig
 from ._scenario import NetworkConfig as NetworkConfig
 from ._scenario import ObserverConfig as ObserverConfig
 from ._scenario import Scenario as Scenario

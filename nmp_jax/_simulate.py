@@ -165,6 +165,7 @@ class Result(eqx.Module):
 
     t: Array
     y: Array
+    y_meas: Array
     y_ref: Array
     yc: Array
     u: Array
@@ -184,7 +185,7 @@ class Result(eqx.Module):
     metrics: RunningMetrics
 
     ARRAYS = (
-        "t", "y", "y_ref", "yc", "u", "u_plant", "u_nn", "u_dc", "delta1", "delta2", "E",
+        "t", "y", "y_meas", "y_ref", "yc", "u", "u_plant", "u_nn", "u_dc", "delta1", "delta2", "E",
         "E_hat", "norm_M", "norm_N",
     )  # fmt: skip
 
@@ -214,6 +215,7 @@ def _record(loop: ClosedLoop, t: Array, x: LoopState, s: Signals) -> dict[str, A
     return dict(
         t=t,
         y=s.y,
+        y_meas=s.y_meas,
         y_ref=s.y_ref,
         yc=s.yc,
         u=s.u,
