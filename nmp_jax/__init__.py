@@ -11,11 +11,16 @@ from ._command import Command as Command
 from ._compensator import Compensator as Compensator
 from ._compensator import augmented_error_matrix as augmented_error_matrix
 from ._compensator import design_compensator as design_compensator
+from ._control import controller_from_control as controller_from_control
+from ._control import design_from_control as design_from_control
+from ._control import design_model_from_control as design_model_from_control
+from ._control import design_model_from_transfer_function as design_model_from_transfer_function
+from ._control import to_control as to_control
 from ._design import DesignModel as DesignModel
-from ._disturbance import Disturbance as Disturbance
 from ._design import LinearController as LinearController
 from ._design import ReferenceModel as ReferenceModel
 from ._design import reference_model as reference_model
+from ._disturbance import Disturbance as Disturbance
 from ._linear import is_hurwitz as is_hurwitz
 from ._linear import kalman_gain as kalman_gain
 from ._linear import lqr as lqr
@@ -55,10 +60,5 @@ from ._simulate import simulate as simulate
 from ._solvers import RK4 as RK4
 from ._solvers import SOLVERS as SOLVERS
 from ._solvers import make_solver as make_solver
-from ._control import controller_from_control as controller_from_control
-from ._control import design_from_control as design_from_control
-from ._control import design_model_from_control as design_model_from_control
-from ._control import design_model_from_transfer_function as design_model_from_transfer_function
-from ._control import to_control as to_control
 
 __version__ = "0.1.0"

@@ -40,8 +40,7 @@ class RingBuffer(eqx.Module):
         """``[v(t), v(t - d), ..., v(t - (count-1) d)]`` of one channel, ``d = stride Ts``."""
         if (count - 1) * stride >= self.length:
             raise ValueError(
-                f"buffer of length {self.length} cannot hold {count} taps {stride} "
-                "samples apart."
+                f"buffer of length {self.length} cannot hold {count} taps {stride} samples apart."
             )
         idx = (self.head - stride * jnp.arange(count)) % self.length
         return self.values[idx, channel]

@@ -18,8 +18,8 @@ from jaxtyping import Array
 from ._buffer import RingBuffer, buffer_length
 from ._command import Command
 from ._compensator import Compensator, augmented_error_matrix
-from ._disturbance import Disturbance
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
+from ._disturbance import Disturbance
 from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
 from ._network import AdaptiveElement
 from ._observer import ErrorObserver, ObserverVariant
@@ -146,9 +146,7 @@ class ClosedLoop(eqx.Module):
         e = yc - y_meas
         u_ec = self.controller.output(x.controller, e)
         nc = self.controller.order
-        z = jnp.concatenate(
-            [jnp.reshape(y_ref - y_meas, (1,)), x.reference[-nc:] - x.controller]
-        )
+        z = jnp.concatenate([jnp.reshape(y_ref - y_meas, (1,)), x.reference[-nc:] - x.controller])
         if self.network_enabled:
             u_nn = self.network.output(x.M, x.N, held.eta)
         else:
@@ -218,9 +216,7 @@ class ClosedLoop(eqx.Module):
         ]
         if self.compensator is not None:
             # before the observer check: the observer is designed from L
-            checks.append(
-                (is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz")
-            )
+            checks.append((is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz"))
         checks.append(
             (
                 is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
@@ -301,9 +297,7 @@ def assemble(
             f"{plant.relative_degree}; the method needs them equal."
         )
     if model.order > plant.order:
-        raise ValueError(
-            f"`model` order m={model.order} exceeds `plant` order n={plant.order}."
-        )
+        raise ValueError(f"`model` order m={model.order} exceeds `plant` order n={plant.order}.")
     if int(delay_steps) < 1:
         raise ValueError(f"`delay_steps` must be a positive integer, got {delay_steps}.")
     if window < plant.order:
@@ -314,7 +308,9 @@ def assemble(
     if window <= model.relative_degree:
         raise ValueError(f"`window` n1={window} must exceed the relative degree r.")
     if disturbance is not None and disturbance.fault_plant is not None:
-        if jax.tree_util.tree_structure(disturbance.fault_plant) != jax.tree_util.tree_structure(plant):
+        if jax.tree_util.tree_structure(disturbance.fault_plant) != jax.tree_util.tree_structure(
+            plant
+        ):
             raise ValueError("`disturbance.fault_plant` must have the same structure as `plant`.")
     ref = reference_model(model, controller)
     A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
@@ -322,7 +318,10 @@ def assemble(
         A = augmented_error_matrix(ref.Abar, ref.bbar, ref.Cbar, compensator)
         nd = compensator.order
         C = jnp.block(
-            [[ref.Cbar, jnp.zeros((ref.Cbar.shape[0], nd))], [jnp.zeros((nd, ref.Abar.shape[0])), jnp.eye(nd)]]
+            [
+                [ref.Cbar, jnp.zeros((ref.Cbar.shape[0], nd))],
+                [jnp.zeros((nd, ref.Abar.shape[0])), jnp.eye(nd)],
+            ]
         )
         bbar = jnp.concatenate([ref.bbar, jnp.zeros(nd)])
     ne = A.shape[0]

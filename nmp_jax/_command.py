@@ -34,9 +34,7 @@ class Command(eqx.Module):
 
     def __check_init__(self):
         if self.kind not in COMMAND_KINDS:
-            raise ValueError(
-                f"command `kind` must be one of {COMMAND_KINDS}, got {self.kind!r}."
-            )
+            raise ValueError(f"command `kind` must be one of {COMMAND_KINDS}, got {self.kind!r}.")
 
     def __call__(self, t: ArrayLike) -> Array:
         t = jnp.asarray(t)

@@ -56,9 +56,7 @@ def design_compensator(
     n, p = Abar.shape[0], Cbar.shape[0]
     R = jnp.reshape(jnp.asarray(lqr_R, Abar.dtype), (1, 1))
     K = lqr(Abar, bbar[:, None], lqr_Q, R)[0]
-    W = jnp.eye(n, dtype=Abar.dtype) + jnp.asarray(ltr_q, Abar.dtype) ** 2 * jnp.outer(
-        bbar, bbar
-    )
+    W = jnp.eye(n, dtype=Abar.dtype) + jnp.asarray(ltr_q, Abar.dtype) ** 2 * jnp.outer(bbar, bbar)
     Lf = kalman_gain(Abar, Cbar, W, jnp.eye(p, dtype=Abar.dtype))
     A_dc = Abar - jnp.outer(bbar, K) - Lf @ Cbar
     return Compensator(A_dc=A_dc, B_dc=Lf, c_dc=-K, d_dc=jnp.zeros(p, Abar.dtype))

@@ -83,7 +83,7 @@ class DesignModel(eqx.Module):
 class LinearController(eqx.Module):
     """Linear controller (3)::
 
-        xc' = Ac xc + bc (yc - y),   u_ec = cc^T xc + dc (yc - y)
+    xc' = Ac xc + bc (yc - y),   u_ec = cc^T xc + dc (yc - y)
     """
 
     Ac: Array

@@ -15,9 +15,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike
 
 
-def transfer_function_to_ss(
-    num: ArrayLike, den: ArrayLike
-) -> tuple[Array, Array, Array, Array]:
+def transfer_function_to_ss(num: ArrayLike, den: ArrayLike) -> tuple[Array, Array, Array, Array]:
     """Controllable canonical realisation of a proper SISO transfer function.
 
     Parameters
@@ -37,8 +35,7 @@ def transfer_function_to_ss(
         raise ValueError("`num` and `den` must be 1-D coefficient sequences.")
     if num.shape[0] > den.shape[0]:
         raise ValueError(
-            f"transfer function is improper: len(num)={num.shape[0]} > "
-            f"len(den)={den.shape[0]}."
+            f"transfer function is improper: len(num)={num.shape[0]} > len(den)={den.shape[0]}."
         )
     n = den.shape[0] - 1
     lead = den[0]

@@ -80,18 +80,12 @@ class CDC2002Plant(AbstractPlant):
     def internal(self, z0: Array, xi: Array) -> Array:
         z1, z2 = z0[0], z0[1]
         x = xi[0]
-        z1_dot = (
-            self.z1_z1 * z1
-            + self.z1_z1z2sq * z1 * z2**2
-            + self.z1_xi * x**self.xi_power_z1
-        )
+        z1_dot = self.z1_z1 * z1 + self.z1_z1z2sq * z1 * z2**2 + self.z1_xi * x**self.xi_power_z1
         z2_dot = self.z2_z2 * z2 + self.z2_z1 * z1 + self.z2_xi * x**self.xi_power_z2
         return jnp.stack([z1_dot, z2_dot])
 
     def h(self, z0: Array, xi: Array, u: Array) -> Array:
-        return (
-            self.xi_xi * xi[0] + self.xi_z1 * z0[0] + self.xi_z2 * z0[1] + self.xi_u * u
-        )
+        return self.xi_xi * xi[0] + self.xi_z1 * z0[0] + self.xi_z2 * z0[1] + self.xi_u * u
 
 
 class LinearNormalFormPlant(AbstractPlant):
@@ -135,10 +129,16 @@ class LinearNormalFormPlant(AbstractPlant):
         self.b = jnp.asarray(b, dtype=float)
         ne = 0 if F_extra is None else jnp.atleast_2d(jnp.asarray(F_extra)).shape[0]
         self.F_extra = (
-            jnp.zeros((0, 0)) if F_extra is None else jnp.atleast_2d(jnp.asarray(F_extra, dtype=float))
+            jnp.zeros((0, 0))
+            if F_extra is None
+            else jnp.atleast_2d(jnp.asarray(F_extra, dtype=float))
         )
-        self.g_extra = jnp.zeros(ne) if g_extra is None else jnp.atleast_1d(jnp.asarray(g_extra, dtype=float))
-        self.h_extra = jnp.zeros(ne) if h_extra is None else jnp.atleast_1d(jnp.asarray(h_extra, dtype=float))
+        self.g_extra = (
+            jnp.zeros(ne) if g_extra is None else jnp.atleast_1d(jnp.asarray(g_extra, dtype=float))
+        )
+        self.h_extra = (
+            jnp.zeros(ne) if h_extra is None else jnp.atleast_1d(jnp.asarray(h_extra, dtype=float))
+        )
         self.relative_degree = int(self.a.shape[0])
         self.order = int(self.a.shape[0] + self.F0.shape[0] + ne)
 

@@ -211,7 +211,9 @@ def _disturbance(scenario: Scenario) -> Disturbance:
     )
 
 
-def build(scenario: Scenario, *, network_enabled: bool | None = None, checks: bool = True) -> ClosedLoop:
+def build(
+    scenario: Scenario, *, network_enabled: bool | None = None, checks: bool = True
+) -> ClosedLoop:
     """Design and assemble the loop that ``scenario`` describes. Traceable.
 
     Parameters
@@ -385,7 +387,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         if k in sim:
             _require(f"simulation.{k}", sim[k] >= 1, f"must be >= 1, got {sim[k]}")
     if "solver" in sim:
-        _require("simulation.solver", sim["solver"] in SOLVERS, f"must be one of {SOLVERS}, got {sim['solver']!r}")
+        _require(
+            "simulation.solver",
+            sim["solver"] in SOLVERS,
+            f"must be one of {SOLVERS}, got {sim['solver']!r}",
+        )
     Ts = sim.pop("sample_period", 0.01)
     try:
         simulation = SimulationConfig(**sim)
@@ -399,7 +405,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
 
     # -- command
     if "kind" in cmd:
-        _require("command.kind", cmd["kind"] in COMMAND_KINDS, f"must be one of {COMMAND_KINDS}, got {cmd['kind']!r}")
+        _require(
+            "command.kind",
+            cmd["kind"] in COMMAND_KINDS,
+            f"must be one of {COMMAND_KINDS}, got {cmd['kind']!r}",
+        )
     if "period" in cmd:
         _require("command.period", cmd["period"] > 0, f"must be > 0, got {cmd['period']}")
     command = Command(**cmd)
@@ -412,7 +422,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     _require("plant.xi_u", pl.get("xi_u", 1.0) != 0, "the input gain must be nonzero")
     plant = CDC2002Plant(**pl)
     if x0 is not None:
-        _require("plant.initial_state", x0.shape == (plant.order,), f"must have {plant.order} entries, got {x0.shape[0]}")
+        _require(
+            "plant.initial_state",
+            x0.shape == (plant.order,),
+            f"must have {plant.order} entries, got {x0.shape[0]}",
+        )
 
     # -- design model
     d = _paper_model()
@@ -421,7 +435,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     _require("model.F0", F0.shape == (q, q), f"must be square, got shape {F0.shape}")
     for k in ("g0", "h0"):
         val = md.get(k, np.asarray(getattr(d, k)))
-        _require(f"model.{k}", val.shape == (q,), f"must have {q} entries to match F0, got {val.shape[0]}")
+        _require(
+            f"model.{k}",
+            val.shape == (q,),
+            f"must have {q} entries to match F0, got {val.shape[0]}",
+        )
     _require("model.b", md.get("b", 1.0) != 0, "the model's input gain b must be nonzero")
     model = DesignModel(
         F0=F0, g0=md.get("g0", d.g0), h0=md.get("h0", d.h0), a=md.get("a", d.a), b=md.get("b", d.b)
@@ -432,7 +450,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         f"relative degree r={model.relative_degree} (len(a)) must equal the plant's "
         f"r={plant.relative_degree}",
     )
-    _require("model.F0", model.order <= plant.order, f"model order m={model.order} exceeds the plant's n={plant.order}")
+    _require(
+        "model.F0",
+        model.order <= plant.order,
+        f"model order m={model.order} exceeds the plant's n={plant.order}",
+    )
 
     # -- controller
     tf_keys = {"num", "den"} & ct.keys()
@@ -441,17 +463,37 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         raise ScenarioError("controller", "give either num/den or Ac/bc/cc/dc, not both")
     if ss_keys:
         missing = {"Ac", "bc", "cc", "dc"} - ss_keys
-        _require("controller", not missing, f"state-space form needs all of Ac, bc, cc, dc; missing {sorted(missing)}")
+        _require(
+            "controller",
+            not missing,
+            f"state-space form needs all of Ac, bc, cc, dc; missing {sorted(missing)}",
+        )
         nc = ct["Ac"].shape[0]
-        _require("controller.Ac", ct["Ac"].shape == (nc, nc), f"must be square, got {ct['Ac'].shape}")
+        _require(
+            "controller.Ac", ct["Ac"].shape == (nc, nc), f"must be square, got {ct['Ac'].shape}"
+        )
         for k in ("bc", "cc"):
-            _require(f"controller.{k}", ct[k].shape == (nc,), f"must have {nc} entries, got {ct[k].shape[0]}")
+            _require(
+                f"controller.{k}",
+                ct[k].shape == (nc,),
+                f"must have {nc} entries, got {ct[k].shape[0]}",
+            )
         controller = LinearController(ct["Ac"], ct["bc"], ct["cc"], ct["dc"])
     elif tf_keys:
-        _require("controller", tf_keys == {"num", "den"}, "transfer-function form needs both num and den")
+        _require(
+            "controller", tf_keys == {"num", "den"}, "transfer-function form needs both num and den"
+        )
         _require("controller.den", ct["den"][0] != 0, "leading coefficient must be nonzero")
-        _require("controller.num", ct["num"].shape[0] <= ct["den"].shape[0], "improper: len(num) > len(den)")
-        _require("controller.den", ct["den"].shape[0] >= 2, "the controller must be dynamic (len(den) >= 2)")
+        _require(
+            "controller.num",
+            ct["num"].shape[0] <= ct["den"].shape[0],
+            "improper: len(num) > len(den)",
+        )
+        _require(
+            "controller.den",
+            ct["den"].shape[0] >= 2,
+            "the controller must be dynamic (len(den) >= 2)",
+        )
         controller = LinearController.from_transfer_function(ct["num"], ct["den"])
     else:
         controller = _paper_controller()
@@ -461,7 +503,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         if k in net:
             _require(f"network.{k}", net[k] > 0, f"adaptation gain must be > 0, got {net[k]}")
     if "k" in net:
-        _require("network.k", net["k"] >= 0, f"sigma-modification gain must be >= 0, got {net['k']}")
+        _require(
+            "network.k", net["k"] >= 0, f"sigma-modification gain must be >= 0, got {net['k']}"
+        )
     for k in ("hidden", "window"):
         if k in net:
             _require(f"network.{k}", net[k] >= 1, f"must be >= 1, got {net[k]}")
@@ -472,7 +516,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         if tbl is not None and k in tbl:
             _require(f"{sec}.{k}", 0 <= tbl[k] < 2**31, f"must lie in [0, 2**31), got {tbl[k]}")
     if "init_scale" in net:
-        _require("network.init_scale", net["init_scale"] >= 0, f"must be >= 0, got {net['init_scale']}")
+        _require(
+            "network.init_scale", net["init_scale"] >= 0, f"must be >= 0, got {net['init_scale']}"
+        )
     network = NetworkConfig(**net)
     _require(
         "network.window",
@@ -481,20 +527,40 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     )
     n_eta = 1 + (network.window - plant.relative_degree) + network.window
     if network.N0 is not None:
-        _require("network.N0", network.N0.shape == (n_eta, network.hidden), f"must have shape ({n_eta}, {network.hidden}) = (len(eta), hidden), got {network.N0.shape}")
+        _require(
+            "network.N0",
+            network.N0.shape == (n_eta, network.hidden),
+            f"must have shape ({n_eta}, {network.hidden}) = (len(eta), hidden), got {network.N0.shape}",
+        )
     if network.M0 is not None:
-        _require("network.M0", network.M0.shape == (network.hidden + 1,), f"must have {network.hidden + 1} entries (hidden + 1), got {network.M0.shape[0]}")
+        _require(
+            "network.M0",
+            network.M0.shape == (network.hidden + 1,),
+            f"must have {network.hidden + 1} entries (hidden + 1), got {network.M0.shape[0]}",
+        )
 
     # -- observer
     if "variant" in obs:
-        _require("observer.variant", obs["variant"] in OBSERVER_VARIANTS, f"must be one of {OBSERVER_VARIANTS}, got {obs['variant']!r}")
+        _require(
+            "observer.variant",
+            obs["variant"] in OBSERVER_VARIANTS,
+            f"must be one of {OBSERVER_VARIANTS}, got {obs['variant']!r}",
+        )
     if "speed" in obs:
-        _require("observer.speed", obs["speed"] > 0 and obs["speed"] != 1.0, f"must be > 0 and != 1, got {obs['speed']}")
+        _require(
+            "observer.speed",
+            obs["speed"] > 0 and obs["speed"] != 1.0,
+            f"must be > 0 and != 1, got {obs['speed']}",
+        )
     observer = ObserverConfig(**obs)
 
     # -- compensator
     explicit = [k for k in ("A", "B", "c", "d") if k in cmp]
-    _require("compensator", len(explicit) in (0, 4), f"explicit matrices need all of A, B, c, d; got only {explicit}")
+    _require(
+        "compensator",
+        len(explicit) in (0, 4),
+        f"explicit matrices need all of A, B, c, d; got only {explicit}",
+    )
     for k in ("lqr_R", "ltr_q"):
         if k in cmp:
             _require(f"compensator.{k}", cmp[k] > 0, f"must be > 0, got {cmp[k]}")
@@ -502,14 +568,30 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
 
     # -- disturbance and fault
     if "noise_std" in dist:
-        _require("disturbance.noise_std", dist["noise_std"] >= 0, f"must be >= 0, got {dist['noise_std']}")
+        _require(
+            "disturbance.noise_std",
+            dist["noise_std"] >= 0,
+            f"must be >= 0, got {dist['noise_std']}",
+        )
     if "noise_seed" in dist:
-        _require("disturbance.noise_seed", 0 <= dist["noise_seed"] < 2**31, f"must lie in [0, 2**31), got {dist['noise_seed']}")
+        _require(
+            "disturbance.noise_seed",
+            0 <= dist["noise_seed"] < 2**31,
+            f"must lie in [0, 2**31), got {dist['noise_seed']}",
+        )
     if "saturation" in dist:
-        _require("disturbance.saturation", dist["saturation"] > 0, f"must be > 0, got {dist['saturation']}")
+        _require(
+            "disturbance.saturation",
+            dist["saturation"] > 0,
+            f"must be > 0, got {dist['saturation']}",
+        )
     disturbance = DisturbanceConfig(**dist)
     if "coefficient" in flt:
-        _require("fault.coefficient", flt["coefficient"] in _PLANT_COEFFS, f"must be one of the plant coefficients {_PLANT_COEFFS}, got {flt['coefficient']!r}")
+        _require(
+            "fault.coefficient",
+            flt["coefficient"] in _PLANT_COEFFS,
+            f"must be one of the plant coefficients {_PLANT_COEFFS}, got {flt['coefficient']!r}",
+        )
     else:
         _require("fault", not flt, "a fault needs `coefficient`")
     fault = FaultConfig(**flt)
@@ -539,23 +621,43 @@ def _shape_checks(scenario: Scenario, nx: int, nz: int) -> None:
     if cfg.enabled and cfg.A is not None:
         nd = cfg.A.shape[0]
         _require("compensator.A", cfg.A.shape == (nd, nd), f"must be square, got {cfg.A.shape}")
-        _require("compensator.B", cfg.B.shape == (nd, nz), f"must have shape ({nd}, {nz}), got {cfg.B.shape}")
-        _require("compensator.c", cfg.c.shape == (nd,), f"must have {nd} entries, got {cfg.c.shape[0]}")
-        _require("compensator.d", cfg.d.shape == (nz,), f"must have {nz} entries, got {cfg.d.shape[0]}")
+        _require(
+            "compensator.B",
+            cfg.B.shape == (nd, nz),
+            f"must have shape ({nd}, {nz}), got {cfg.B.shape}",
+        )
+        _require(
+            "compensator.c", cfg.c.shape == (nd,), f"must have {nd} entries, got {cfg.c.shape[0]}"
+        )
+        _require(
+            "compensator.d", cfg.d.shape == (nz,), f"must have {nz} entries, got {cfg.d.shape[0]}"
+        )
     if cfg.enabled and cfg.lqr_Q is not None:
-        _require("compensator.lqr_Q", cfg.lqr_Q.shape == (nx, nx), f"must have shape ({nx}, {nx}), got {cfg.lqr_Q.shape}")
+        _require(
+            "compensator.lqr_Q",
+            cfg.lqr_Q.shape == (nx, nx),
+            f"must have shape ({nx}, {nx}), got {cfg.lqr_Q.shape}",
+        )
     nd = 0 if not cfg.enabled else (nx if cfg.A is None else cfg.A.shape[0])
     ne = nx + nd
     if scenario.Q is not None:
-        _require("lyapunov.Q", scenario.Q.shape == (ne, ne), f"must have shape ({ne}, {ne}), got {scenario.Q.shape}")
+        _require(
+            "lyapunov.Q",
+            scenario.Q.shape == (ne, ne),
+            f"must have shape ({ne}, {ne}), got {scenario.Q.shape}",
+        )
     if scenario.observer.K is not None:
         nzo = nz + nd
-        _require("observer.K", scenario.observer.K.shape == (ne, nzo), f"must have shape ({ne}, {nzo}), got {scenario.observer.K.shape}")
+        _require(
+            "observer.K",
+            scenario.observer.K.shape == (ne, nzo),
+            f"must have shape ({ne}, {nzo}), got {scenario.observer.K.shape}",
+        )
 
 
 _CHECK_KEYS = {
     "controller": "controller",
-    "observer": "observer.K" ,
+    "observer": "observer.K",
     "lyapunov": "lyapunov.Q",
     "compensator": "compensator",
 }
@@ -571,10 +673,18 @@ def validate(scenario: Scenario) -> None:
     nx, nz = ref.Abar.shape[0], ref.Cbar.shape[0]
     _shape_checks(scenario, nx, nz)
     ev = eigenvalues(ref.Abar)
-    _require("controller", bool(np.all(ev.real < 0)), f"Abar of (4) is not Hurwitz (eigenvalues {np.round(ev, 4)}); the controller does not stabilise the design model")
+    _require(
+        "controller",
+        bool(np.all(ev.real < 0)),
+        f"Abar of (4) is not Hurwitz (eigenvalues {np.round(ev, 4)}); the controller does not stabilise the design model",
+    )
     if scenario.compensator.enabled and scenario.compensator.lqr_Q is not None:
         Ql = np.asarray(scenario.compensator.lqr_Q)
-        _require("compensator.lqr_Q", np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0, "must be symmetric positive semi-definite")
+        _require(
+            "compensator.lqr_Q",
+            np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0,
+            "must be symmetric positive semi-definite",
+        )
     loop = build(scenario, checks=False)
     for ok, message in loop.design_checks():
         if not bool(ok):
@@ -646,13 +756,32 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
             network[k] = num(getattr(n, k))
     out = {
         "simulation": sim,
-        "command": {"kind": s.command.kind, "amplitude": num(s.command.amplitude), "period": num(s.command.period)},
+        "command": {
+            "kind": s.command.kind,
+            "amplitude": num(s.command.amplitude),
+            "period": num(s.command.period),
+        },
         "plant": plant,
-        "model": {"F0": num(s.model.F0), "g0": num(s.model.g0), "h0": num(s.model.h0), "a": num(s.model.a), "b": num(s.model.b)},
-        "controller": {"Ac": num(s.controller.Ac), "bc": num(s.controller.bc), "cc": num(s.controller.cc), "dc": num(s.controller.dc)},
+        "model": {
+            "F0": num(s.model.F0),
+            "g0": num(s.model.g0),
+            "h0": num(s.model.h0),
+            "a": num(s.model.a),
+            "b": num(s.model.b),
+        },
+        "controller": {
+            "Ac": num(s.controller.Ac),
+            "bc": num(s.controller.bc),
+            "cc": num(s.controller.cc),
+            "dc": num(s.controller.dc),
+        },
         "network": network,
         "observer": {"variant": s.observer.variant, "speed": num(s.observer.speed)},
-        "compensator": {"enabled": s.compensator.enabled, "lqr_R": num(s.compensator.lqr_R), "ltr_q": num(s.compensator.ltr_q)},
+        "compensator": {
+            "enabled": s.compensator.enabled,
+            "lqr_R": num(s.compensator.lqr_R),
+            "ltr_q": num(s.compensator.ltr_q),
+        },
     }
     d = s.disturbance
     out["disturbance"] = {
@@ -663,7 +792,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
     if d.noise_std is not None:
         out["disturbance"]["noise_std"] = num(d.noise_std)
     if s.fault.coefficient is not None:
-        out["fault"] = {"coefficient": s.fault.coefficient, "value": num(s.fault.value), "time": num(s.fault.time)}
+        out["fault"] = {
+            "coefficient": s.fault.coefficient,
+            "value": num(s.fault.value),
+            "time": num(s.fault.time),
+        }
     if s.observer.K is not None:
         out["observer"]["K"] = num(s.observer.K)
     if s.Q is not None:

@@ -102,8 +102,14 @@ class SimulationConfig(eqx.Module):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {v!r}.")
-        if self.checkpoints is not None and (isinstance(self.checkpoints, bool) or not isinstance(self.checkpoints, int) or self.checkpoints < 1):
-            raise ValueError(f"`checkpoints` must be None or a positive integer, got {self.checkpoints!r}.")
+        if self.checkpoints is not None and (
+            isinstance(self.checkpoints, bool)
+            or not isinstance(self.checkpoints, int)
+            or self.checkpoints < 1
+        ):
+            raise ValueError(
+                f"`checkpoints` must be None or a positive integer, got {self.checkpoints!r}."
+            )
         if not self.divergence_bound > 0:
             raise ValueError(f"`divergence_bound` must be positive, got {self.divergence_bound}.")
 
@@ -267,7 +273,7 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
 
 
 @eqx.filter_jit
-def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) -> Result:
+def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result:
     """Simulate the closed loop from ``t = 0`` to ``config.t1``.
 
     One jit-compiled function; works under ``jax.vmap`` (batch the loop's arrays) and
@@ -278,12 +284,13 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
     loop
         The assembled loop (:func:`nmp_jax.assemble` or :func:`nmp_jax.build`).
     config
-        Horizon, solver and step; see :class:`SimulationConfig`.
+        Horizon, solver and step; see :class:`SimulationConfig` (default: its defaults).
 
     Returns
     -------
     Result
     """
+    config = SimulationConfig() if config is None else config
     K = config.num_samples(loop.sample_period)
     S = config.save_every
     Ts = loop.sample_period
@@ -342,7 +349,9 @@ def simulate(loop: ClosedLoop, config: SimulationConfig = SimulationConfig()) ->
         carry, rec = sample_step(carry, j * S, record=True)
         if S > 1:
             carry, _ = scan(
-                lambda c, k: (sample_step(c, k, record=False)[0], None), carry, j * S + jnp.arange(1, S)
+                lambda c, k: (sample_step(c, k, record=False)[0], None),
+                carry,
+                j * S + jnp.arange(1, S),
             )
         return carry, rec
 

@@ -25,9 +25,9 @@ class RK4(diffrax.AbstractERK):
     """
 
     tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
-    interpolation_cls: ClassVar[
-        Callable[..., diffrax.ThirdOrderHermitePolynomialInterpolation]
-    ] = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    interpolation_cls: ClassVar[Callable[..., diffrax.ThirdOrderHermitePolynomialInterpolation]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    )
 
     def order(self, terms):
         del terms
@@ -76,11 +76,11 @@ def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args):
                 needed[j] = needed[j] or bool(a[i][j] != 0)
 
     def combine(coeffs, ks):
-        terms = [(float(w), k) for w, k in zip(coeffs, ks) if w != 0 and k is not None]
+        terms = [(float(w), k) for w, k in zip(coeffs, ks, strict=False) if w != 0 and k is not None]
         if not terms:
             return y0
         return jax.tree_util.tree_map(
-            lambda y, *kk: y + dt * sum(w * k for (w, _), k in zip(terms, kk)),
+            lambda y, *kk: y + dt * sum(w * k for (w, _), k in zip(terms, kk, strict=False)),
             y0,
             *[k for _, k in terms],
         )

@@ -15,7 +15,6 @@ import itertools
 import json
 import math
 import os
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -40,7 +39,16 @@ STRUCTURAL = (
     "compensator.enabled",
     "observer.variant",
 )
-METRICS = ("status", "t_diverged", "rms_error", "max_error", "max_u", "max_u_nn", "norm_M", "norm_N")
+METRICS = (
+    "status",
+    "t_diverged",
+    "rms_error",
+    "max_error",
+    "max_u",
+    "max_u_nn",
+    "norm_M",
+    "norm_N",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,20 +130,24 @@ def _numeric_paths(scenario: Scenario, path: str) -> list[str]:
         return [
             f"{base}.{f.name}"
             for f in dataclasses.fields(obj)
-            if not f.metadata.get("static", False) and eqx.is_array(getattr(obj, f.name))
+            if not f.metadata.get("static", False)
+            and eqx.is_array(getattr(obj, f.name))
             and jnp.ndim(getattr(obj, f.name)) == 0
         ]
     leaf = _get(scenario, path)
     if not eqx.is_array(leaf):
         raise ScenarioError(
-            path, "is not a numeric setting of this scenario (None or static); set it in the scenario first"
+            path,
+            "is not a numeric setting of this scenario (None or static); set it in the scenario first",
         )
     return [path]
 
 
 def _set(scenario: Scenario, path: str, value: Any) -> Scenario:
     parts = path.split(".")
-    return eqx.tree_at(lambda s: _get(s, ".".join(parts)), scenario, value, is_leaf=lambda x: x is None)
+    return eqx.tree_at(
+        lambda s: _get(s, ".".join(parts)), scenario, value, is_leaf=lambda x: x is None
+    )
 
 
 def _replace_static(scenario: Scenario, path: str, value: Any) -> Scenario:
@@ -202,7 +214,9 @@ def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
     if jnp.issubdtype(dtype, jnp.integer):
         # integer settings (seeds): uniform integers in [low, high]
         if p.kind != "uniform" or p.relative is not None:
-            raise ScenarioError(p.path, "an integer setting takes kind = 'uniform' with low and high")
+            raise ScenarioError(
+                p.path, "an integer setting takes kind = 'uniform' with low and high"
+            )
         return jax.random.randint(key, (), int(p.low), int(p.high) + 1, dtype)
     if p.kind == "uniform":
         u = jax.random.uniform(key, (), dtype)
@@ -232,7 +246,7 @@ def perturbed(
     sizes = [len(grid) for _, grid in plan.grids]
     strides = [math.prod(sizes[i + 1 :]) for i in range(len(sizes))]
     g = index // plan.n
-    for (path, grid), stride in zip(plan.grids, strides):
+    for (path, grid), stride in zip(plan.grids, strides, strict=False):
         v = jnp.asarray(grid, dtype=float)[(g // stride) % len(grid)]
         scenario = _set(scenario, path, v.astype(jnp.result_type(_get(scenario, path))))
         values.append(v)
@@ -254,7 +268,9 @@ def nominal_scenario(scenario: Scenario) -> Scenario:
     )
 
 
-def _trace_config(config: SimulationConfig, sample_period: float, traces: int | None) -> SimulationConfig:
+def _trace_config(
+    config: SimulationConfig, sample_period: float, traces: int | None
+) -> SimulationConfig:
     if not traces:
         # keep one sample only: the metrics are accumulated at full resolution anyway
         K = config.num_samples(sample_period)
@@ -279,7 +295,12 @@ def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int 
             **{f"nominal_{k}": v for k, v in run_metrics(r_nom).items()},
         }
         if traces:
-            out |= {"trace_t": r_nn.t, "trace_y_ref": r_nn.y_ref, "trace_y_nn": r_nn.y, "trace_y_nominal": r_nom.y}
+            out |= {
+                "trace_t": r_nn.t,
+                "trace_y_ref": r_nn.y_ref,
+                "trace_y_nn": r_nn.y,
+                "trace_y_nominal": r_nom.y,
+            }
         return out
 
     return one
@@ -369,7 +390,9 @@ def sweep(
     -------
     SweepResult
     """
-    perturbations = list(default_perturbations(scenario) if perturbations is None else perturbations)
+    perturbations = list(
+        default_perturbations(scenario) if perturbations is None else perturbations
+    )
     plan = make_plan(scenario, perturbations, n)
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
@@ -389,11 +412,16 @@ def sweep(
         if manifest.exists() and resume:
             old = json.loads(manifest.read_text())
             if old.get("fingerprint") != fp:
-                raise ScenarioError(str(manifest), "an existing sweep with other settings is in this folder; use another --out or --no-resume")
+                raise ScenarioError(
+                    str(manifest),
+                    "an existing sweep with other settings is in this folder; use another --out or --no-resume",
+                )
         elif not resume:
             for f in chunk_dir.glob("chunk_*.npz"):
                 f.unlink()
-        manifest.write_text(json.dumps({"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size}))
+        manifest.write_text(
+            json.dumps({"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size})
+        )
 
     bar = None
     if progress:
@@ -503,13 +531,23 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
         "both_bounded": int(both.sum()),
         "nn_better_fraction": float(np.mean(rn < rm)) if both.any() else None,
         "relative_rms_improvement": _quantiles(rel),
-        "nn_only_bounded": int(((runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] != Status.FINISHED)).sum()),
-        "nominal_only_bounded": int(((runs["nn_status"] != Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)).sum()),
+        "nn_only_bounded": int(
+            (
+                (runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] != Status.FINISHED)
+            ).sum()
+        ),
+        "nominal_only_bounded": int(
+            (
+                (runs["nn_status"] != Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)
+            ).sum()
+        ),
     }
     rms_nn = np.where(runs["nn_status"] == Status.FINISHED, runs["nn_rms_error"], -np.inf)
     order = np.argsort(-rms_nn)[:worst]
     out["worst_bounded_nn"] = [
-        {"run": int(i), "rms_error": float(rms_nn[i]), **params_of(i)} for i in order if np.isfinite(rms_nn[i])
+        {"run": int(i), "rms_error": float(rms_nn[i]), **params_of(i)}
+        for i in order
+        if np.isfinite(rms_nn[i])
     ]
     for loop in ("nn", "nominal"):
         dead = np.flatnonzero(runs[f"{loop}_status"] != Status.FINISHED)
@@ -539,13 +577,17 @@ def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any
     settings = data.get("sweep", {})
     bad = set(settings) - {"n", "seed", "chunk_size", "traces"}
     if bad:
-        raise ScenarioError(f"sweep.{sorted(bad)[0]}", "unknown key; known: n, seed, chunk_size, traces")
+        raise ScenarioError(
+            f"sweep.{sorted(bad)[0]}", "unknown key; known: n, seed, chunk_size, traces"
+        )
     fields = {f.name for f in dataclasses.fields(Perturbation)}
     perts = []
     for i, table in enumerate(data.get("perturbation", [])):
         extra = set(table) - fields
         if extra:
-            raise ScenarioError(f"perturbation[{i}].{sorted(extra)[0]}", f"unknown key; known: {sorted(fields)}")
+            raise ScenarioError(
+                f"perturbation[{i}].{sorted(extra)[0]}", f"unknown key; known: {sorted(fields)}"
+            )
         if "path" not in table:
             raise ScenarioError(f"perturbation[{i}]", "needs a path")
         try:

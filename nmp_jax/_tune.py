@@ -160,19 +160,32 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
         path = ALIASES.get(name, name)
         if path in ("network.hidden", "network.window", "network.delay", "network.enabled",
                     "compensator.enabled", "observer.variant"):  # fmt: skip
-            raise ScenarioError(name, f"{path} is structural (it sets shapes or code paths); it cannot be tuned by gradient, sweep it instead")
+            raise ScenarioError(
+                name,
+                f"{path} is structural (it sets shapes or code paths); it cannot be tuned by gradient, sweep it instead",
+            )
         if path in ("network.init_seed", "disturbance.noise_seed"):
             raise ScenarioError(name, f"{path} is an integer seed; it has no gradient")
         if path == "observer.speed" and scenario.observer.K is not None:
-            raise ScenarioError(name, "observer.speed has no effect: the scenario gives an explicit observer.K")
+            raise ScenarioError(
+                name, "observer.speed has no effect: the scenario gives an explicit observer.K"
+            )
         if path.startswith("compensator.") and not scenario.compensator.enabled:
             raise ScenarioError(name, f"{path} has no effect: the compensator is off")
         if path.startswith("compensator.") and scenario.compensator.A is not None:
-            raise ScenarioError(name, f"{path} has no effect: the compensator's matrices are given explicitly")
-        if path.startswith("network.") and path != "network.init_scale" and not scenario.network.enabled:
+            raise ScenarioError(
+                name, f"{path} has no effect: the compensator's matrices are given explicitly"
+            )
+        if (
+            path.startswith("network.")
+            and path != "network.init_scale"
+            and not scenario.network.enabled
+        ):
             raise ScenarioError(name, f"{path} has no effect: the network is off")
         if path == "network.init_scale" and scenario.network.N0 is not None:
-            raise ScenarioError(name, "network.init_scale has no effect: the scenario gives N0 explicitly")
+            raise ScenarioError(
+                name, "network.init_scale has no effect: the scenario gives N0 explicitly"
+            )
         if path in PD_MATRICES:
             if _get(scenario, path) is None:
                 scenario = _set(scenario, path, _default_matrix(scenario, path))
@@ -182,14 +195,18 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
         try:
             value = _get(scenario, path)
         except ScenarioError:
-            raise ScenarioError(name, f"no such parameter (known short names: {sorted(ALIASES)}, or a dotted path)") from None
+            raise ScenarioError(
+                name, f"no such parameter (known short names: {sorted(ALIASES)}, or a dotted path)"
+            ) from None
         if value is None or not eqx.is_array(value):
             raise ScenarioError(name, f"{path} is not a numeric setting of this scenario")
         if not jnp.issubdtype(jnp.result_type(value), jnp.floating):
             raise ScenarioError(name, f"{path} is not a real number; it has no gradient")
         if path in POSITIVE:
             if not bool(jnp.all(jnp.asarray(value) > 0)):
-                raise ScenarioError(name, f"{path} must be > 0 to be tuned on a log scale, got {value}")
+                raise ScenarioError(
+                    name, f"{path} must be > 0 to be tuned on a log scale, got {value}"
+                )
             out.append(Tunable(path, "log", tuple(jnp.shape(value))))
         else:
             out.append(Tunable(path, "identity", tuple(jnp.shape(value))))
@@ -203,7 +220,9 @@ def initial_theta(scenario: Scenario, tunables: Sequence[Tunable]) -> dict[str, 
     return {t.path: t.to_theta(jnp.asarray(_get(scenario, t.path), float)) for t in tunables}
 
 
-def apply_theta(scenario: Scenario, tunables: Sequence[Tunable], theta: dict[str, jax.Array]) -> Scenario:
+def apply_theta(
+    scenario: Scenario, tunables: Sequence[Tunable], theta: dict[str, jax.Array]
+) -> Scenario:
     """The scenario with the tuned values put in. Traceable."""
     for t in tunables:
         scenario = _set(scenario, t.path, t.from_theta(theta[t.path]))
@@ -267,7 +286,9 @@ class Objective(eqx.Module):
 
     def run_loss(self, scenario: Scenario) -> jax.Array:
         r = simulate(build(scenario, checks=False), self._config())
-        return weighted_loss(loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights)
+        return weighted_loss(
+            loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights
+        )
 
     def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
         sc = apply_theta(self.scenario, self.tunables, theta)
@@ -275,7 +296,9 @@ class Objective(eqx.Module):
             return self.run_loss(sc)
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         key = jax.random.PRNGKey(self.key)
-        losses = jax.vmap(lambda i: self.run_loss(perturbed(sc, plan, i, key)[0]))(jnp.arange(self.batch))
+        losses = jax.vmap(lambda i: self.run_loss(perturbed(sc, plan, i, key)[0]))(
+            jnp.arange(self.batch)
+        )
         return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
 
 
@@ -297,7 +320,12 @@ def _forward(objective, theta):
     return f(flat), unravel(jax.jacfwd(f)(flat))
 
 
-def gradient(objective: Objective, theta: dict[str, jax.Array], *, mode: Literal["reverse", "forward"] = "reverse"):
+def gradient(
+    objective: Objective,
+    theta: dict[str, jax.Array],
+    *,
+    mode: Literal["reverse", "forward"] = "reverse",
+):
     """``(loss, d loss / d theta)``, jit-compiled. ``forward`` mode (for a handful of
     parameters) needs ``checkpoints = None`` (the checkpointed scan has no
     forward-mode rule)."""
@@ -418,7 +446,12 @@ def tune(
         theta, opt_state = new_theta, new_opt_state
         if out is not None:
             leaves = jax.tree_util.tree_leaves((theta, opt_state))
-            np.savez(out / "state.tmp.npz", step=i + 1, n_leaves=len(leaves), **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)})
+            np.savez(
+                out / "state.tmp.npz",
+                step=i + 1,
+                n_leaves=len(leaves),
+                **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
+            )
             (out / "state.tmp.npz").replace(out / "state.npz")
             (out / "history.json").write_text(json.dumps(history, indent=1))
         if bar is not None:
@@ -435,7 +468,9 @@ def tune(
     if bar is not None:
         bar.close()
     tuned = apply_theta(objective.scenario, objective.tunables, theta)
-    return TuneResult(scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables))
+    return TuneResult(
+        scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables)
+    )
 
 
 # -- honest evaluation ------------------------------------------------------------------
@@ -465,7 +500,15 @@ def evaluate_heldout(
     if overlap:
         raise ValueError(f"held-out draws overlap the training draws: {sorted(overlap)[:5]}")
     res = {
-        name: sweep(sc, perturbations, n, key, chunk_size=chunk_size, progress=False, first_index=first_index)
+        name: sweep(
+            sc,
+            perturbations,
+            n,
+            key,
+            chunk_size=chunk_size,
+            progress=False,
+            first_index=first_index,
+        )
         for name, sc in (("default", default), ("tuned", tuned))
     }
     assert np.array_equal(res["default"].runs["params"], res["tuned"].runs["params"])

@@ -7,11 +7,11 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 import time
-import dataclasses
 from dataclasses import replace
 from pathlib import Path
 
@@ -80,7 +80,9 @@ def reproduction_runs(scenario) -> dict[str, object]:
     for variant in ("known_input", "printed"):
         for comp in (True, False):
             name = f"nn_{variant}" + ("" if comp else "_no_compensator")
-            runs[name] = nj.run(_variant(scenario, variant=variant, compensator=comp), network_enabled=True)
+            runs[name] = nj.run(
+                _variant(scenario, variant=variant, compensator=comp), network_enabled=True
+            )
     return runs
 
 
@@ -101,7 +103,10 @@ def cmd_reproduce(args) -> int:
     fig = plots.modelling_error(runs[main_nn])
     fig.savefig(out / "fig3.png", dpi=120)
     fig = plots.observer_comparison(
-        {"known_input observer": runs["nn_known_input"], "printed observer (21)": runs["nn_printed"]},
+        {
+            "known_input observer": runs["nn_known_input"],
+            "printed observer (21)": runs["nn_printed"],
+        },
         t_max=min(20.0, scenario.simulation.t1),
     )
     fig.savefig(out / "fig_observers.png", dpi=120)
@@ -130,7 +135,9 @@ def cmd_reproduce(args) -> int:
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
     for name, r in runs.items():
         print(_describe(name, r))
-    print(f"wrote {out / 'fig2.png'}, {out / 'fig3.png'}, {out / 'fig_observers.png'}, {out / 'metrics.json'}")
+    print(
+        f"wrote {out / 'fig2.png'}, {out / 'fig3.png'}, {out / 'fig_observers.png'}, {out / 'metrics.json'}"
+    )
     return 0
 
 
@@ -167,7 +174,9 @@ def cmd_sweep(args) -> int:
     written = ["summary.json", "runs.npz", "envelope.png", "histogram.png"]
     if len(result.plan.grids) == 2:
         plots.sweep_map(runs, result.plan.grids).savefig(out / "map_bounded.png", dpi=120)
-        plots.sweep_map(runs, result.plan.grids, quantity="median_rms").savefig(out / "map_rms.png", dpi=120)
+        plots.sweep_map(runs, result.plan.grids, quantity="median_rms").savefig(
+            out / "map_rms.png", dpi=120
+        )
         written += ["map_bounded.png", "map_rms.png"]
     s = result.summary
     for loop in ("nn", "nominal"):
@@ -176,7 +185,9 @@ def cmd_sweep(args) -> int:
             f"{loop:8s}: bounded {s[loop]['bounded']}/{s['total_runs']} "
             f"(95% CI {ci[0]:.3f}-{ci[1]:.3f}), median RMS {s[loop]['rms_error']['q50']}"
         )
-    print(f"{s['total_runs']} paired runs in {wall:.1f} s; wrote {', '.join(str(out / w) for w in written)}")
+    print(
+        f"{s['total_runs']} paired runs in {wall:.1f} s; wrote {', '.join(str(out / w) for w in written)}"
+    )
     return 0
 
 
@@ -187,13 +198,27 @@ def cmd_tune(args) -> int:
     import nmp_jax as nj
     from nmp_jax import plots
     from nmp_jax._sweep import default_perturbations, load_sweep_file
-    from nmp_jax._tune import ALIASES, LossWeights, Objective, evaluate_heldout, initial_theta, resolve_tunables, sensitivity, tune, value
+    from nmp_jax._tune import (
+        ALIASES,
+        LossWeights,
+        Objective,
+        evaluate_heldout,
+        initial_theta,
+        resolve_tunables,
+        sensitivity,
+        tune,
+        value,
+    )
 
     scenario = _load(args.config)
     names = [p.strip() for p in args.params.split(",") if p.strip()]
     tuned_in, tunables = resolve_tunables(scenario, names)
-    perturbations = load_sweep_file(args.sweep)[0] if args.sweep else default_perturbations(scenario)
-    weights = LossWeights(ise=args.w_ise, itae=args.w_itae, effort=args.w_effort, weight_norm=args.w_weights)
+    perturbations = (
+        load_sweep_file(args.sweep)[0] if args.sweep else default_perturbations(scenario)
+    )
+    weights = LossWeights(
+        ise=args.w_ise, itae=args.w_itae, effort=args.w_effort, weight_norm=args.w_weights
+    )
     objective = Objective(
         tuned_in, tuple(tunables), weights, tuple(perturbations), batch=args.batch,
         robust=args.robust, alpha=args.alpha, key=args.seed, checkpoints=args.checkpoints,
@@ -212,7 +237,9 @@ def cmd_tune(args) -> int:
                 pass
         sc_all, tun_all = resolve_tunables(tuned_in, ok)
         obj_all = dataclasses.replace(objective, scenario=sc_all, tunables=tuple(tun_all))
-        report["sensitivity_abs_dloss_dtheta"] = sensitivity(obj_all, initial_theta(sc_all, tun_all))
+        report["sensitivity_abs_dloss_dtheta"] = sensitivity(
+            obj_all, initial_theta(sc_all, tun_all)
+        )
         print("sensitivity |d loss / d theta| (theta = log of positive gains):")
         for k, v in sorted(report["sensitivity_abs_dloss_dtheta"].items(), key=lambda kv: -kv[1]):
             print(f"  {k:22s} {v:.4g}")
@@ -224,14 +251,19 @@ def cmd_tune(args) -> int:
     (out / "tuned.toml").write_text(nj.scenario_to_toml(tuned))
     plots.tuning_loss(result.history).savefig(out / "loss.png", dpi=120)
     before, after = nj.run(tuned_in), nj.run(tuned)
-    plots.output_response({"default": before, "tuned": after}, title="Before and after tuning").savefig(out / "responses.png", dpi=120)
+    plots.output_response(
+        {"default": before, "tuned": after}, title="Before and after tuning"
+    ).savefig(out / "responses.png", dpi=120)
     report |= {
         "initial_loss": result.history["loss"][0],
         "final_loss": float(value(objective, result.theta)),
         "steps": len(result.history["loss"]),
         "initial_params": result.history["params"][0],
         "tuned_params": nj._tune.parameter_values(result.tunables, result.theta),
-        "nominal_scenario_rms": {"default": float(nj.tracking_rms(before)), "tuned": float(nj.tracking_rms(after))},
+        "nominal_scenario_rms": {
+            "default": float(nj.tracking_rms(before)),
+            "tuned": float(nj.tracking_rms(after)),
+        },
     }
     if args.heldout:
         train = range(args.batch) if args.batch else ()
@@ -240,13 +272,19 @@ def cmd_tune(args) -> int:
             first_index=max(args.batch, 1) + 10_000, training_indices=train,
         )  # fmt: skip
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    print(f"loss {report['initial_loss']:.5g} -> {report['final_loss']:.5g} in {report['steps']} steps")
+    print(
+        f"loss {report['initial_loss']:.5g} -> {report['final_loss']:.5g} in {report['steps']} steps"
+    )
     print("tuned:", json.dumps(report["tuned_params"]))
     if "heldout" in report:
         h = report["heldout"]
-        print(f"held-out ({h['n']} draws): median RMS default {h['default']['rms_error_median']}, tuned {h['tuned']['rms_error_median']}; "
-              f"bounded {h['default']['bounded']} vs {h['tuned']['bounded']}")
-    print(f"wrote {out / 'history.json'}, {out / 'tuned.toml'}, {out / 'report.json'}, {out / 'loss.png'}, {out / 'responses.png'}")
+        print(
+            f"held-out ({h['n']} draws): median RMS default {h['default']['rms_error_median']}, tuned {h['tuned']['rms_error_median']}; "
+            f"bounded {h['default']['bounded']} vs {h['tuned']['bounded']}"
+        )
+    print(
+        f"wrote {out / 'history.json'}, {out / 'tuned.toml'}, {out / 'report.json'}, {out / 'loss.png'}, {out / 'responses.png'}"
+    )
     del jax
     return 0
 
@@ -269,10 +307,15 @@ def make_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reproduce)
     w = sub.add_parser("sweep", help="paired Monte Carlo robustness sweep (NN vs nominal)")
     w.add_argument("--config", help="scenario TOML (default: the paper's example)")
-    w.add_argument("--sweep", help="sweep TOML with [[perturbation]] tables (default: "
-                   "+/-20 %% uniform on every plant coefficient, amplitude U[0.5, 2.0])")
+    w.add_argument(
+        "--sweep",
+        help="sweep TOML with [[perturbation]] tables (default: "
+        "+/-20 %% uniform on every plant coefficient, amplitude U[0.5, 2.0])",
+    )
     w.add_argument("--n", type=int, help="draws (per grid point, with grids); default 1000")
-    w.add_argument("--out", required=True, help="output folder (chunks, summary.json, runs.npz, plots)")
+    w.add_argument(
+        "--out", required=True, help="output folder (chunks, summary.json, runs.npz, plots)"
+    )
     w.add_argument("--seed", type=int, help="seed of the draws (default 0)")
     w.add_argument("--chunk-size", type=int, help="runs per vmapped chunk (default 256)")
     w.add_argument("--no-resume", action="store_true", help="discard finished chunks in --out")
@@ -280,9 +323,21 @@ def make_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_sweep)
     t = sub.add_parser("tune", help="tune design parameters by gradient through the simulation")
     t.add_argument("--config", help="scenario TOML (default: the paper's example)")
-    t.add_argument("--params", required=True, help="comma-separated: F,G,k,Q,speed,lqr_R,ltr_q,lqr_Q,slope,bias,init_scale or dotted paths")
-    t.add_argument("--batch", type=int, default=0, help="robust loss over this many perturbed draws (0: the scenario alone)")
-    t.add_argument("--sweep", help="sweep TOML giving the perturbations of the batch (default: the sweep default)")
+    t.add_argument(
+        "--params",
+        required=True,
+        help="comma-separated: F,G,k,Q,speed,lqr_R,ltr_q,lqr_Q,slope,bias,init_scale or dotted paths",
+    )
+    t.add_argument(
+        "--batch",
+        type=int,
+        default=0,
+        help="robust loss over this many perturbed draws (0: the scenario alone)",
+    )
+    t.add_argument(
+        "--sweep",
+        help="sweep TOML giving the perturbations of the batch (default: the sweep default)",
+    )
     t.add_argument("--robust", choices=("mean", "cvar"), default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
     t.add_argument("--steps", type=int, default=30)
@@ -291,7 +346,11 @@ def make_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--checkpoints", type=int, default=64, help="reverse-mode checkpoints")
     t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
-    t.add_argument("--sensitivity", action="store_true", help="report |d loss/d theta| for every tunable parameter first")
+    t.add_argument(
+        "--sensitivity",
+        action="store_true",
+        help="report |d loss/d theta| for every tunable parameter first",
+    )
     t.add_argument("--w-ise", type=float, default=1.0)
     t.add_argument("--w-itae", type=float, default=0.0)
     t.add_argument("--w-effort", type=float, default=0.0)

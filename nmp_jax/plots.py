@@ -46,7 +46,10 @@ def _mark_divergence(ax, result: Result, label: str) -> None:
 
 
 def output_response(
-    runs: Mapping[str, Result], *, title: str = "Output response comparison", t_max: float | None = None
+    runs: Mapping[str, Result],
+    *,
+    title: str = "Output response comparison",
+    t_max: float | None = None,
 ):
     """Fig. 2 of the paper: ``y_ref`` and the plant output ``y`` of each run.
 
@@ -78,7 +81,9 @@ def output_response(
     return fig
 
 
-def modelling_error(result: Result, *, t_max: float = 40.0, title: str = "Modelling error and adaptive signal"):
+def modelling_error(
+    result: Result, *, t_max: float = 40.0, title: str = "Modelling error and adaptive signal"
+):
     """Fig. 3 of the paper: ``u_NN`` with ``Delta1`` (top) and ``Delta2`` (bottom).
 
     Parameters
@@ -151,7 +156,10 @@ def sweep_envelope(runs: Mapping[str, np.ndarray], *, title: str = "Sweep envelo
     t = runs["trace_t"][0]
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(t, np.nanmedian(runs["trace_y_ref"], axis=0), "k--", lw=1.5, label="$y_m$ (median)")
-    for key, label, color in (("trace_y_nominal", "nominal", "C0"), ("trace_y_nn", "with NN", "C1")):
+    for key, label, color in (
+        ("trace_y_nominal", "nominal", "C0"),
+        ("trace_y_nn", "with NN", "C1"),
+    ):
         y = runs[key]
         with np.errstate(all="ignore"):
             lo, med, hi = (np.nanpercentile(y, q, axis=0) for q in (5, 50, 95))
@@ -204,9 +212,9 @@ def sweep_map(runs: Mapping[str, np.ndarray], grid: Sequence, *, quantity: str =
     (pa, va), (pb, vb) = grid
     na, nb = len(va), len(vb)
     per_point = len(runs["index"]) // (na * nb)
-    point = (runs["index"] // per_point)
+    point = runs["index"] // per_point
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
-    for ax, (loop, label) in zip(axes, (("nominal", "nominal"), ("nn", "with NN"))):
+    for ax, (loop, label) in zip(axes, (("nominal", "nominal"), ("nn", "with NN")), strict=False):
         Z = np.full((na, nb), np.nan)
         for ia in range(na):
             for ib in range(nb):

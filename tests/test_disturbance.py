@@ -12,7 +12,9 @@ import nmp_jax as nj
 def base(t1=40.0, **sections):
     """Plant (27) made equal to the design model (28), nominal loop, zero command."""
     sc = nj.Scenario(
-        plant=nj.CDC2002Plant(xi_z1=-1.0, xi_z2=0.0, z1_z1=1.0, z1_z1z2sq=0.0, z1_xi=2.0, z2_z1=0.0, z2_xi=0.0),
+        plant=nj.CDC2002Plant(
+            xi_z1=-1.0, xi_z2=0.0, z1_z1=1.0, z1_z1z2sq=0.0, z1_xi=2.0, z2_z1=0.0, z2_xi=0.0
+        ),
         command=nj.Command(kind="step", amplitude=0.0),
     )
     sc = dataclasses.replace(
@@ -49,12 +51,22 @@ def test_saturation_limits_the_plant_input_only_when_active():
     sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=20.0))
     free = nj.run(sc)
     umax = float(np.max(np.abs(np.asarray(free.u_plant))))
-    loose = nj.run(dataclasses.replace(sc, disturbance=dataclasses.replace(sc.disturbance, saturation=umax * 1.01)))
+    loose = nj.run(
+        dataclasses.replace(
+            sc, disturbance=dataclasses.replace(sc.disturbance, saturation=umax * 1.01)
+        )
+    )
     np.testing.assert_array_equal(np.asarray(loose.y), np.asarray(free.y))
-    tight = nj.run(dataclasses.replace(sc, disturbance=dataclasses.replace(sc.disturbance, saturation=0.5 * umax)))
+    tight = nj.run(
+        dataclasses.replace(
+            sc, disturbance=dataclasses.replace(sc.disturbance, saturation=0.5 * umax)
+        )
+    )
     up = np.asarray(tight.u_plant)
     assert np.max(np.abs(up)) <= 0.5 * umax + 1e-12
-    np.testing.assert_allclose(up, np.clip(np.asarray(tight.u), -0.5 * umax, 0.5 * umax), atol=1e-12)
+    np.testing.assert_allclose(
+        up, np.clip(np.asarray(tight.u), -0.5 * umax, 0.5 * umax), atol=1e-12
+    )
     assert np.max(np.abs(np.asarray(tight.y) - np.asarray(free.y))) > 1e-3
 
 
@@ -62,10 +74,14 @@ def test_fault_at_zero_equals_the_changed_plant_and_later_fault_splits_in_time()
     sc = nj.Scenario()
     sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=12.0))
     changed = nj.run(dataclasses.replace(sc, plant=nj.CDC2002Plant(z1_z1=1.1)))
-    at0 = nj.run(dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=0.0)))
+    at0 = nj.run(
+        dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=0.0))
+    )
     np.testing.assert_array_equal(np.asarray(at0.y), np.asarray(changed.y))
     nominal = nj.run(sc)
-    later = nj.run(dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=6.0)))
+    later = nj.run(
+        dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=6.0))
+    )
     t = np.asarray(later.t)
     np.testing.assert_array_equal(np.asarray(later.y)[t < 6.0], np.asarray(nominal.y)[t < 6.0])
     assert np.max(np.abs(np.asarray(later.y)[t > 7.0] - np.asarray(nominal.y)[t > 7.0])) > 1e-4
@@ -85,7 +101,11 @@ def test_measurement_noise_statistics_and_seeding():
     assert abs(np.corrcoef(n[:-1], n[1:])[0, 1]) < 5 / np.sqrt(n.size)
     again = nj.run(sc)
     np.testing.assert_array_equal(np.asarray(again.y_meas), np.asarray(r.y_meas))
-    other = nj.run(dataclasses.replace(sc, disturbance=dataclasses.replace(sc.disturbance, noise_seed=np.asarray(8, np.int32))))
+    other = nj.run(
+        dataclasses.replace(
+            sc, disturbance=dataclasses.replace(sc.disturbance, noise_seed=np.asarray(8, np.int32))
+        )
+    )
     assert np.max(np.abs(np.asarray(other.y_meas) - np.asarray(r.y_meas))) > 1e-3
     # the noise reaches the loop: the plant output moves although the command is zero
     assert np.max(np.abs(np.asarray(r.y))) > 1e-4

@@ -72,8 +72,18 @@ def test_draws_follow_the_perturbations(reference_sweep):
     # a re-simulation of one drawn run, built by hand, gives the same metrics
     i = 7
     sc = short_scenario()
-    plant = nj.CDC2002Plant(**{n.split(".")[1]: float(runs["params"][i, j]) for j, n in enumerate(names) if n.startswith("plant.")})
-    sc = dataclasses.replace(sc, plant=plant, command=nj.Command(amplitude=float(runs["params"][i, names.index("command.amplitude")])))
+    plant = nj.CDC2002Plant(
+        **{
+            n.split(".")[1]: float(runs["params"][i, j])
+            for j, n in enumerate(names)
+            if n.startswith("plant.")
+        }
+    )
+    sc = dataclasses.replace(
+        sc,
+        plant=plant,
+        command=nj.Command(amplitude=float(runs["params"][i, names.index("command.amplitude")])),
+    )
     r = nj.run(sc)
     np.testing.assert_allclose(float(nj.tracking_rms(r)), runs["nn_rms_error"][i], rtol=1e-10)
 
@@ -84,7 +94,7 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
         "import jax, numpy as np, sys\n"
         "jax.config.update('jax_enable_x64', True)\n"
         "assert len(jax.devices()) == 2, jax.devices()\n"
-        "sys.path.insert(0, %r)\n" % str(Path(__file__).parent)
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
         + "from test_sweep import short_scenario, PERTS\n"
         "from nmp_jax._sweep import sweep\n"
         "r = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=6, progress=False)\n"
@@ -99,7 +109,15 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
 
 def test_plant_equal_to_model_gives_zero_error():
     # Plant (27) with these coefficients is the design model (28) plus a decoupled z2.
-    as_model = {"xi_z1": -1.0, "xi_z2": 0.0, "z1_z1": 1.0, "z1_z1z2sq": 0.0, "z1_xi": 2.0, "z2_z1": 0.0, "z2_xi": 0.0}
+    as_model = {
+        "xi_z1": -1.0,
+        "xi_z2": 0.0,
+        "z1_z1": 1.0,
+        "z1_z1z2sq": 0.0,
+        "z1_xi": 2.0,
+        "z2_z1": 0.0,
+        "z2_xi": 0.0,
+    }
     perts = [Perturbation(f"plant.{k}", "grid", values=[v]) for k, v in as_model.items()]
     perts.append(Perturbation("command.amplitude", "uniform", low=0.5, high=2.0))
     r = sweep(short_scenario(t1=4.0), perts, n=4, key=0, chunk_size=4, progress=False)
@@ -115,14 +133,18 @@ def test_divergence_is_counted_and_statistics_stay_finite():
     sc = short_scenario(t1=6.0)
     r = sweep(sc, perts, n=1, key=0, chunk_size=6, progress=False)
     # independent count: one plain run per amplitude
-    expected = [nj.run(dataclasses.replace(sc, command=nj.Command(amplitude=a))).status_name for a in amps]
+    expected = [
+        nj.run(dataclasses.replace(sc, command=nj.Command(amplitude=a))).status_name for a in amps
+    ]
     got = [nj.Status(int(s)).label for s in r.runs["nn_status"]]
     assert got == expected
     n_div = expected.count("diverged")
     assert 0 < n_div < len(amps), "the grid should hold both bounded and diverged runs"
     s = r.summary
     assert s["nn"]["diverged"] == n_div and s["nn"]["bounded"] == len(amps) - n_div
-    assert [d["run"] for d in s["nn_diverged_runs"]] == [i for i, e in enumerate(expected) if e == "diverged"]
+    assert [d["run"] for d in s["nn_diverged_runs"]] == [
+        i for i, e in enumerate(expected) if e == "diverged"
+    ]
     for d in s["nn_diverged_runs"]:
         assert 0 < d["t_diverged"] <= 6.0
     text = json.dumps(s, allow_nan=False)  # raises on any NaN or inf
@@ -160,7 +182,9 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     whole = tmp_path / "whole"
     subprocess.run(cmd + ["--out", str(whole)], check=True, timeout=600, capture_output=True)
     broken = tmp_path / "broken"
-    proc = subprocess.Popen(cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     chunks = broken / "chunks"
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -175,19 +199,28 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     res = subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
     with np.load(whole / "runs.npz") as a, np.load(broken / "runs.npz") as b:
         _same_runs(dict(a), dict(b))
-    assert json.loads((whole / "summary.json").read_text()) == json.loads((broken / "summary.json").read_text())
+    assert json.loads((whole / "summary.json").read_text()) == json.loads(
+        (broken / "summary.json").read_text()
+    )
     del res
 
 
 def test_bad_sweep_inputs_name_the_key(tmp_path):
     with pytest.raises(nj.ScenarioError, match="plant.nope"):
-        sweep(short_scenario(), [Perturbation("plant.nope", "uniform", low=0, high=1)], n=2, progress=False)
+        sweep(
+            short_scenario(),
+            [Perturbation("plant.nope", "uniform", low=0, high=1)],
+            n=2,
+            progress=False,
+        )
     with pytest.raises(nj.ScenarioError, match="network.hidden"):
         Perturbation("network.hidden", "uniform", low=1, high=2)
     with pytest.raises(nj.ScenarioError, match="uniform needs"):
         Perturbation("network.F", "uniform")
     f = tmp_path / "s.toml"
-    f.write_text("[[perturbation]]\npath = 'network.F'\nkind = 'uniform'\nlow = 1\nhigh = 2\nbogus = 3\n")
+    f.write_text(
+        "[[perturbation]]\npath = 'network.F'\nkind = 'uniform'\nlow = 1\nhigh = 2\nbogus = 3\n"
+    )
     from nmp_jax._sweep import load_sweep_file
 
     with pytest.raises(nj.ScenarioError, match=r"perturbation\[0\].bogus"):

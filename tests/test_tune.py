@@ -53,7 +53,9 @@ def richardson_fd(f, theta, path, index, h):
 def all_params():
     # 10 s: long enough for the weights to move (|M| grows from 0 to ~1e-2)
     sc, tun = resolve_tunables(scenario(10.0), ALL)
-    obj = Objective(sc, tuple(tun), LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0), checkpoints=16)
+    obj = Objective(
+        sc, tuple(tun), LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0), checkpoints=16
+    )
     theta = initial_theta(sc, tun)
     loss, grad = gradient(obj, theta)
     return obj, theta, loss, grad
@@ -68,7 +70,10 @@ def test_every_tunable_gradient_matches_finite_differences(all_params):
         g = np.asarray(g).reshape(-1)
         for i in range(g.size):
             fd = richardson_fd(f, theta, path, i, h=1e-3)
-            scale = max(abs(fd), 1e-3 * float(np.max(np.abs(np.concatenate([np.ravel(v) for v in grad.values()])))))
+            scale = max(
+                abs(fd),
+                1e-3 * float(np.max(np.abs(np.concatenate([np.ravel(v) for v in grad.values()])))),
+            )
             assert abs(g[i] - fd) <= 1e-5 * scale, (path, i, g[i], fd)
             checked += 1
     assert checked == sum(np.size(v) for v in theta.values()) >= 11
@@ -121,7 +126,9 @@ def test_short_tuning_run_lowers_the_loss(tmp_path):
     assert last < first
     # the tuned scenario is the tuned theta, and writes a TOML that loads back
     back = nj.loads_scenario(nj.scenario_to_toml(res.scenario))
-    np.testing.assert_allclose(float(back.observer.speed), float(jnp.exp(res.theta["observer.speed"])), rtol=1e-12)
+    np.testing.assert_allclose(
+        float(back.observer.speed), float(jnp.exp(res.theta["observer.speed"])), rtol=1e-12
+    )
 
 
 def test_interrupted_tuning_resumes_without_loss(tmp_path):
@@ -138,7 +145,15 @@ def test_interrupted_tuning_resumes_without_loss(tmp_path):
 def test_robust_batch_and_heldout_are_disjoint():
     perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
     sc, tun = resolve_tunables(scenario(3.0), ["F"])
-    obj = Objective(sc, tuple(tun), perturbations=tuple(perts), batch=4, robust="cvar", alpha=0.5, checkpoints=None)
+    obj = Objective(
+        sc,
+        tuple(tun),
+        perturbations=tuple(perts),
+        batch=4,
+        robust="cvar",
+        alpha=0.5,
+        checkpoints=None,
+    )
     theta = initial_theta(sc, tun)
     # the robust loss is the mean of the worst half of the four training draws
     plan = nj._sweep.make_plan(sc, perts, 4)
@@ -176,7 +191,9 @@ def test_untunable_parameters_are_named(overrides, name, match):
     sc = scenario(2.0)
     if overrides.get("observer_K"):
         loop = nj.build(sc)
-        sc = dataclasses.replace(sc, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K)))
+        sc = dataclasses.replace(
+            sc, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K))
+        )
     if overrides.get("compensator_off"):
         sc = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, enabled=False))
     with pytest.raises(nj.ScenarioError, match=match) as e:
