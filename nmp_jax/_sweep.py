@@ -260,11 +260,14 @@ def perturbed(
 
 def nominal_scenario(scenario: Scenario) -> Scenario:
     """The nominal loop of a scenario: the linear controller alone (no NN, no
-    Section 4 compensator)."""
+    Section 4 compensator). ``Q`` and an explicit observer ``K`` belong to the adaptive
+    element (and are sized for the compensated error), so they are dropped."""
     return dataclasses.replace(
         scenario,
         network=dataclasses.replace(scenario.network, enabled=False),
         compensator=dataclasses.replace(scenario.compensator, enabled=False),
+        observer=dataclasses.replace(scenario.observer, K=None),
+        Q=None,
     )
 
 

@@ -372,6 +372,10 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as e:
         print(f"nmp-jax: error: {e}", file=sys.stderr)
         return 2
+    except ValueError as e:
+        # shape and structure checks of the library name their argument too
+        print(f"nmp-jax: error: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("nmp-jax: interrupted", file=sys.stderr)
         return 130
