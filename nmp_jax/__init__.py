@@ -60,5 +60,22 @@ from ._simulate import simulate as simulate
 from ._solvers import RK4 as RK4
 from ._solvers import SOLVERS as SOLVERS
 from ._solvers import make_solver as make_solver
+from ._sweep import Perturbation as Perturbation
+from ._sweep import SweepResult as SweepResult
+from ._sweep import default_perturbations as default_perturbations
+from ._sweep import load_sweep_file as load_sweep_file
+from ._sweep import nominal_scenario as nominal_scenario
+from ._sweep import sweep as sweep
+from ._tune import LossWeights as LossWeights
+from ._tune import Objective as Objective
+from ._tune import TuneResult as TuneResult
+from ._tune import cvar as cvar
+from ._tune import evaluate_heldout as evaluate_heldout
+from ._tune import gradient as gradient
+from ._tune import initial_theta as initial_theta
+from ._tune import loss_terms as loss_terms
+from ._tune import resolve_tunables as resolve_tunables
+from ._tune import sensitivity as sensitivity
+from ._tune import tune as tune
 
 __version__ = "0.1.0"
