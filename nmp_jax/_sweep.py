@@ -165,7 +165,7 @@ class SweepPlan:
 
     draws: tuple[tuple[str, Perturbation], ...]  # (resolved path, perturbation)
     grids: tuple[tuple[str, tuple[float, ...]], ...]
-    variants: tuple[dict[str, Any], ...]
+    variants: tuple[tuple[tuple[str, Any], ...], ...]  # ((path, value), ...) per variant
     n: int  # draws per grid point and variant
 
     @property
@@ -205,7 +205,7 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     if dup:
         raise ScenarioError(f"perturbation {sorted(dup)[0]!r}", "is perturbed twice")
     combos = itertools.product(*[[(p.path, v) for v in p.values] for p in structural])
-    variants = tuple(dict(c) for c in combos) or ({},)
+    variants = tuple(tuple(c) for c in combos) or ((),)
     return SweepPlan(tuple(draws), tuple(grids), variants, n)
 
 
@@ -307,6 +307,12 @@ def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int 
         return out
 
     return one
+
+
+@eqx.filter_jit
+def _run_chunk(scenario, plan, key, traces, indices):
+    # one compiled chunk per structure: later sweeps of the same structure reuse it
+    return jax.vmap(_paired_fn(scenario, plan, key, traces))(indices)
 
 
 # -- execution --------------------------------------------------------------------------
@@ -437,9 +443,8 @@ def sweep(
     chunk_id = 0
     for vi, variant in enumerate(plan.variants):
         sc = scenario
-        for path, value in variant.items():
+        for path, value in variant:
             sc = _replace_static(sc, path, value)
-        fn = jax.jit(jax.vmap(_paired_fn(sc, plan, base_key, traces)), in_shardings=sharding)
         for start in range(0, R, chunk_size):
             stop = min(R, start + chunk_size)
             path = None if chunk_dir is None else chunk_dir / f"chunk_{chunk_id:06d}.npz"
@@ -452,7 +457,8 @@ def sweep(
                 continue
             idx = np.arange(start, start + chunk_size)
             idx = first_index + np.minimum(idx, R - 1)  # pad the last chunk; dropped below
-            res = fn(jax.device_put(jnp.asarray(idx), sharding))
+            # the computation follows the sharding of its input across the devices
+            res = _run_chunk(sc, plan, base_key, traces, jax.device_put(jnp.asarray(idx), sharding))
             res = {k: np.asarray(v)[: stop - start] for k, v in res.items()}
             res["index"] = first_index + np.arange(start, stop)
             res["variant"] = np.full(stop - start, vi)
@@ -504,7 +510,7 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
     names = plan.param_names
     out: dict[str, Any] = {"total_runs": int(runs["index"].shape[0]), "parameters": list(names)}
     if len(plan.variants) > 1:
-        out["variants"] = [{k: v for k, v in var.items()} for var in plan.variants]
+        out["variants"] = [dict(var) for var in plan.variants]
 
     def params_of(i):
         return {n: float(runs["params"][i, j]) for j, n in enumerate(names)} | (

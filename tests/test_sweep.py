@@ -179,8 +179,6 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     cfg.write_text(SHORT_TOML.replace("t1 = 2.0", "t1 = 20.0"))
     cmd = [sys.executable, "-m", "nmp_jax.cli", "sweep", "--config", str(cfg), "--n", "40",
            "--chunk-size", "4", "--no-progress"]  # fmt: skip
-    whole = tmp_path / "whole"
-    subprocess.run(cmd + ["--out", str(whole)], check=True, timeout=600, capture_output=True)
     broken = tmp_path / "broken"
     proc = subprocess.Popen(
         cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -196,13 +194,19 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     done_before = len(list(chunks.glob("chunk_*.npz")))
     assert 2 <= done_before < 10, f"the kill should land mid-sweep ({done_before} of 10 chunks)"
     assert not (broken / "runs.npz").exists()
-    res = subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
-    with np.load(whole / "runs.npz") as a, np.load(broken / "runs.npz") as b:
-        _same_runs(dict(a), dict(b))
-    assert json.loads((whole / "summary.json").read_text()) == json.loads(
-        (broken / "summary.json").read_text()
-    )
-    del res
+    subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
+    # the unbroken sweep, in this process, with the CLI's settings (default seed and
+    # perturbations, traces as the CLI picks them)
+    from nmp_jax.cli import _default_traces
+
+    sc = nj.load_scenario(cfg)
+    whole = sweep(
+        sc, nj.default_perturbations(sc), 40, 0, chunk_size=4, progress=False,
+        traces=_default_traces(sc.simulation.num_samples(sc.sample_period)),
+    )  # fmt: skip
+    with np.load(broken / "runs.npz") as b:
+        _same_runs(whole.runs, dict(b))
+    assert json.loads((broken / "summary.json").read_text()) == json.loads(json.dumps(whole.summary))
 
 
 def test_bad_sweep_inputs_name_the_key(tmp_path):
@@ -225,3 +229,31 @@ def test_bad_sweep_inputs_name_the_key(tmp_path):
 
     with pytest.raises(nj.ScenarioError, match=r"perturbation\[0\].bogus"):
         load_sweep_file(f)
+
+
+def test_nominal_loop_ignores_the_adaptive_elements_matrices():
+    # Q (and an explicit K) are sized for the compensated error (6 x 6); the nominal
+    # loop has no compensator, so they must not reach it (a tuned scenario has them).
+    sc = short_scenario()
+    loop = nj.build(sc)
+    Q = np.diag(np.arange(1.0, 7.0))
+    sc = dataclasses.replace(sc, Q=Q, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K)))
+    nom = nj.nominal_scenario(sc)
+    assert nom.Q is None and nom.observer.K is None and not nom.compensator.enabled
+    r = sweep(sc, PERTS, n=2, key=3, chunk_size=12, progress=False)
+    assert r.runs["nominal_status"].shape == (2,)
+
+
+def test_structural_variants_compile_one_loop_each():
+    # hidden units 4 vs 6: two compiled variants, the same draws in each (paired by index)
+    perts = [Perturbation("network.hidden", "structural", values=[4, 6]), PERTS[1]]
+    r = sweep(short_scenario(), perts, n=3, key=1, chunk_size=3, progress=False)
+    assert r.summary["total_runs"] == 6 and r.summary["variants"] == [{"network.hidden": 4}, {"network.hidden": 6}]
+    v = r.runs["variant"]
+    np.testing.assert_array_equal(r.runs["params"][v == 0], r.runs["params"][v == 1])
+    # each variant equals a plain run of that structure
+    for vi, hidden in enumerate((4, 6)):
+        amp = float(r.runs["params"][v == vi][0, 0])
+        sc = short_scenario()
+        sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, hidden=hidden), command=nj.Command(amplitude=amp))
+        np.testing.assert_allclose(float(nj.tracking_rms(nj.run(sc))), r.runs["nn_rms_error"][v == vi][0], rtol=1e-10)

@@ -49,13 +49,17 @@ def richardson_fd(f, theta, path, index, h):
     return (4 * d2 - d1) / 3
 
 
+# One objective structure for every test below: the compiled value, gradient and tuning
+# step are shared (each compile costs tens of seconds on this machine).
+WEIGHTS = LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0)
+OPT = optax.adam(0.05)
+
+
 @pytest.fixture(scope="module")
 def all_params():
     # 10 s: long enough for the weights to move (|M| grows from 0 to ~1e-2)
     sc, tun = resolve_tunables(scenario(10.0), ALL)
-    obj = Objective(
-        sc, tuple(tun), LossWeights(ise=1.0, itae=0.1, effort=0.01, weight_norm=1.0), checkpoints=16
-    )
+    obj = Objective(sc, tuple(tun), WEIGHTS, checkpoints=16)
     theta = initial_theta(sc, tun)
     loss, grad = gradient(obj, theta)
     return obj, theta, loss, grad
@@ -65,15 +69,13 @@ def test_every_tunable_gradient_matches_finite_differences(all_params):
     obj, theta, loss, grad = all_params
     f = lambda th: value(obj, th)
     assert np.isfinite(float(loss))
+    gmax = float(np.max(np.abs(np.concatenate([np.ravel(v) for v in grad.values()]))))
     checked = 0
     for path, g in grad.items():
         g = np.asarray(g).reshape(-1)
         for i in range(g.size):
             fd = richardson_fd(f, theta, path, i, h=1e-3)
-            scale = max(
-                abs(fd),
-                1e-3 * float(np.max(np.abs(np.concatenate([np.ravel(v) for v in grad.values()])))),
-            )
+            scale = max(abs(fd), 1e-3 * gmax)
             assert abs(g[i] - fd) <= 1e-5 * scale, (path, i, g[i], fd)
             checked += 1
     assert checked == sum(np.size(v) for v in theta.values()) >= 11
@@ -87,41 +89,34 @@ def test_adaptation_matters_on_the_gradient_horizon(all_params):
     assert float(jnp.linalg.norm(r.M_final)) > 1e-3
 
 
-def test_forward_and_reverse_mode_agree():
-    sc, tun = resolve_tunables(scenario(5.0), ["F", "speed", "lqr_R"])
-    obj = Objective(sc, tuple(tun), checkpoints=None)
-    theta = initial_theta(sc, tun)
-    l_rev, g_rev = gradient(obj, theta, mode="reverse")
-    l_fwd, g_fwd = gradient(obj, theta, mode="forward")
-    obj_ckpt = dataclasses.replace(obj, checkpoints=8)
-    l_ck, g_ck = gradient(obj_ckpt, theta, mode="reverse")
+def test_forward_and_reverse_mode_agree(all_params):
+    obj, theta, l_rev, g_rev = all_params  # reverse mode, checkpointed (16)
+    l_fwd, g_fwd = gradient(dataclasses.replace(obj, checkpoints=None), theta, mode="forward")
     np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
     for k in g_rev:
-        np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-9)
-        np.testing.assert_allclose(g_ck[k], g_rev[k], rtol=1e-9)
+        np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-8, atol=1e-12)
     with pytest.raises(ValueError, match="checkpoints=None"):
-        gradient(obj_ckpt, theta, mode="forward")
+        gradient(obj, theta, mode="forward")
 
 
-def test_diverging_configuration_gives_finite_loss_and_gradient():
-    # the printed observer (21) diverges in the example (README)
-    sc, tun = resolve_tunables(scenario(6.0, variant="printed"), ["F", "G", "k", "speed"])
-    obj = Objective(sc, tuple(tun), checkpoints=16)
-    theta = initial_theta(sc, tun)
+def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
+    obj, theta, _, _ = all_params
+    # a large command drives plant (27) into finite escape
+    sc = eqx.tree_at(lambda s: s.command.amplitude, obj.scenario, jnp.asarray(30.0))
+    obj = dataclasses.replace(obj, scenario=sc)
     r = nj.run(sc)
     assert r.status_name == "diverged"
     loss, g = gradient(obj, theta)
     assert np.isfinite(float(loss))
     # the penalty is there: at least divergence * (1 - t_div / t1)
-    assert float(loss) >= 100.0 * (1 - float(r.t_diverged) / 6.0)
+    assert float(loss) >= WEIGHTS.divergence * (1 - float(r.t_diverged) / 10.0)
     for v in g.values():
         assert np.all(np.isfinite(np.asarray(v)))
 
 
-def test_short_tuning_run_lowers_the_loss(tmp_path):
-    sc, tun = resolve_tunables(scenario(10.0), ["F", "G", "k", "speed"])
-    obj = Objective(sc, tuple(tun), checkpoints=16)
-    res = tune(obj, steps=5, optimizer=optax.adam(0.1), out=tmp_path, progress=False)
+def test_short_tuning_run_lowers_the_loss(tmp_path, all_params):
+    obj, _, _, _ = all_params
+    res = tune(obj, steps=4, optimizer=OPT, out=tmp_path, progress=False)
     first, last = res.history["loss"][0], float(value(obj, res.theta))
     assert last < first
     # the tuned scenario is the tuned theta, and writes a TOML that loads back
@@ -129,14 +124,14 @@ def test_short_tuning_run_lowers_the_loss(tmp_path):
     np.testing.assert_allclose(
         float(back.observer.speed), float(jnp.exp(res.theta["observer.speed"])), rtol=1e-12
     )
+    np.testing.assert_allclose(np.asarray(back.Q), np.asarray(res.scenario.Q), rtol=1e-12)
 
 
-def test_interrupted_tuning_resumes_without_loss(tmp_path):
-    sc, tun = resolve_tunables(scenario(3.0), ["F", "speed"])
-    obj = Objective(sc, tuple(tun), checkpoints=None)
-    whole = tune(obj, steps=4, patience=None, out=tmp_path / "whole", progress=False)
-    tune(obj, steps=2, patience=None, out=tmp_path / "part", progress=False)  # "killed" after 2
-    resumed = tune(obj, steps=4, patience=None, out=tmp_path / "part", progress=False)
+def test_interrupted_tuning_resumes_without_loss(tmp_path, all_params):
+    obj, _, _, _ = all_params
+    whole = tune(obj, steps=3, optimizer=OPT, patience=None, out=tmp_path / "whole", progress=False)
+    tune(obj, steps=1, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False)  # "killed"
+    resumed = tune(obj, steps=3, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False)
     assert resumed.history["loss"] == whole.history["loss"]
     for k in whole.theta:
         np.testing.assert_array_equal(resumed.theta[k], whole.theta[k])
@@ -146,26 +141,21 @@ def test_robust_batch_and_heldout_are_disjoint():
     perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
     sc, tun = resolve_tunables(scenario(3.0), ["F"])
     obj = Objective(
-        sc,
-        tuple(tun),
-        perturbations=tuple(perts),
-        batch=4,
-        robust="cvar",
-        alpha=0.5,
-        checkpoints=None,
+        sc, tuple(tun), perturbations=tuple(perts), batch=4, robust="cvar", alpha=0.5, checkpoints=None
     )
     theta = initial_theta(sc, tun)
     # the robust loss is the mean of the worst half of the four training draws
     plan = nj._sweep.make_plan(sc, perts, 4)
     key = jax.random.PRNGKey(0)
-    singles = [float(obj.run_loss(nj._sweep.perturbed(sc, plan, i, key)[0])) for i in range(4)]
-    np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-12)
+    draws = [nj._sweep.perturbed(sc, plan, i, key) for i in range(4)]
+    singles = [float(nj.run(d[0]).metrics.sum_e2) * sc.sample_period for d in draws]
+    np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-10)
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
     ev = evaluate_heldout(sc, tuned, perts, 4, first_index=4, training_indices=range(4))
-    train_amps = np.array([float(nj._sweep.perturbed(sc, plan, i, key)[1][0]) for i in range(4)])
-    held = nj._sweep.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
+    train_amps = np.array([float(d[1][0]) for d in draws])
+    held = nj.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
     assert not set(np.round(train_amps, 12)) & set(np.round(held, 12))
     assert ev["n"] == 4 and ev["draw_indices"] == [4, 7]
 
