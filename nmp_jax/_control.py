@@ -67,9 +67,13 @@ def _poly(name: str, which: str, coeffs: Any) -> np.ndarray:
     try:
         p = np.atleast_1d(np.asarray(coeffs, dtype=float))
     except (TypeError, ValueError):
-        raise ValueError(f"`{name}`: the {which} must be a sequence of real numbers, got {coeffs!r}") from None
+        raise ValueError(
+            f"`{name}`: the {which} must be a sequence of real numbers, got {coeffs!r}"
+        ) from None
     if p.ndim != 1 or p.size == 0:
-        raise ValueError(f"`{name}`: the {which} must be a non-empty 1-D coefficient sequence, got shape {p.shape}")
+        raise ValueError(
+            f"`{name}`: the {which} must be a non-empty 1-D coefficient sequence, got shape {p.shape}"
+        )
     if not np.all(np.isfinite(p)):
         raise ValueError(f"`{name}`: the {which} has non-finite coefficients {p}")
     return p
@@ -95,7 +99,10 @@ def _cancellations(num: np.ndarray, den: np.ndarray, tol: float) -> list[complex
 
 
 def _fmt_roots(roots) -> str:
-    return ", ".join(f"{complex(r).real:.6g}" + (f"{complex(r).imag:+.6g}j" if abs(complex(r).imag) > 0 else "") for r in roots)
+    return ", ".join(
+        f"{complex(r).real:.6g}" + (f"{complex(r).imag:+.6g}j" if abs(complex(r).imag) > 0 else "")
+        for r in roots
+    )
 
 
 def _normal_form(name: str, num: np.ndarray, den: np.ndarray, cancel_tol: float) -> DesignModel:
@@ -218,43 +225,48 @@ def _markov_relative_degree(A, B, C, D, rtol: float) -> int:
     return -1
 
 
-def _tf_coefficients(name: str, sys: Any, *, strictly_proper: bool) -> tuple[np.ndarray, np.ndarray]:
-    """``(num, den)`` of a SISO continuous-time system, leading zeros stripped."""
-    control = _check_siso_continuous(name, sys)
-    if isinstance(sys, control.StateSpace):
-        A, B = np.asarray(sys.A, float), np.asarray(sys.B, float)
-        C, D = np.asarray(sys.C, float), np.asarray(sys.D, float)
-        if not all(np.all(np.isfinite(M)) for M in (A, B, C, D)):
-            raise ValueError(f"`{name}` has non-finite matrices")
-        n = A.shape[0]
-        if n == 0:
-            return np.atleast_1d(D[0, 0]), np.ones(1)
-        den = np.poly(A)
-        if strictly_proper:
-            r = _markov_relative_degree(A, B, C, D, 1e-10)
-            if r == 0:
-                raise ValueError(
-                    f"`{name}` has a direct feedthrough D = {D[0, 0]:g} (relative degree 0); "
-                    "the design model (2) must be strictly proper, relative degree r >= 1"
-                )
-            if r < 0:
-                raise ValueError(f"`{name}` has a zero transfer function (C A^k B = 0 for all k)")
-            tf = control.ss2tf(sys)
-            num = np.asarray(tf.num[0][0], float)
-            num = np.concatenate([np.zeros(max(0, n + 1 - num.size)), num])[-(n + 1) :]
-            # the Markov parameters fix the degree: drop the round-off above it
-            num = num[r:]
-            den = np.asarray(tf.den[0][0], float)
-            den = np.concatenate([np.zeros(max(0, n + 1 - den.size)), den])[-(n + 1) :]
-            return num, den
-        tf = control.ss2tf(sys)
-        return _strip(np.asarray(tf.num[0][0], float), 1e-12), _strip(np.asarray(tf.den[0][0], float))
-    num = _strip(np.asarray(sys.num[0][0], float))
+#: leading numerator coefficients below this fraction of the largest one are round-off
+#: (python-control's arithmetic, ``feedback``, products) and are dropped
+ROUND_OFF = 1e-12
+
+
+def _tf_coefficients(name: str, sys: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(num, den)`` of a SISO continuous-time transfer function, leading zeros (and
+    round-off, see :data:`ROUND_OFF`) of the numerator stripped."""
+    num = np.asarray(sys.num[0][0], float)
     den = _strip(np.asarray(sys.den[0][0], float))
     if not (np.all(np.isfinite(num)) and np.all(np.isfinite(den))):
         raise ValueError(f"`{name}` has non-finite coefficients")
     if den.size == 1 and den[0] == 0:
         raise ValueError(f"`{name}` has a zero denominator")
+    return _strip(num, ROUND_OFF), den
+
+
+def _model_coefficients(sys: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(num, den)`` of the design model; for a state-space model the relative degree
+    comes from its Markov parameters, so round-off in ``ss2tf`` cannot change it."""
+    control = _check_siso_continuous("model", sys)
+    if not isinstance(sys, control.StateSpace):
+        return _tf_coefficients("model", sys)
+    A, B = np.asarray(sys.A, float), np.asarray(sys.B, float)
+    C, D = np.asarray(sys.C, float), np.asarray(sys.D, float)
+    if not all(np.all(np.isfinite(M)) for M in (A, B, C, D)):
+        raise ValueError("`model` has non-finite matrices")
+    n = A.shape[0]
+    if n == 0:
+        return np.atleast_1d(D[0, 0]), np.ones(1)
+    r = _markov_relative_degree(A, B, C, D, 1e-10)
+    if r == 0:
+        raise ValueError(
+            f"`model` has a direct feedthrough D = {D[0, 0]:g} (relative degree 0); "
+            "the design model (2) must be strictly proper, relative degree r >= 1"
+        )
+    if r < 0:
+        raise ValueError("`model` has a zero transfer function (C A^k B = 0 for all k)")
+    tf = control.ss2tf(sys)
+    pad = lambda p: np.concatenate([np.zeros(max(0, n + 1 - p.size)), p])[-(n + 1) :]
+    num = pad(np.asarray(tf.num[0][0], float))[r:]  # degree n - r, by the Markov parameters
+    den = pad(np.asarray(tf.den[0][0], float))
     return num, den
 
 
@@ -270,7 +282,9 @@ def design_model_from_control(
         strictly proper, no pole-zero cancellation (a state-space model must be a
         minimal realisation). It is converted through its transfer function, so only
         the input-output behaviour counts (the normal form is unique up to ``zl``
-        coordinates, see the module docstring).
+        coordinates, see the module docstring). Leading numerator coefficients below
+        :data:`ROUND_OFF` times the largest are taken as round-off and dropped; a
+        state-space model's relative degree comes from its Markov parameters.
     relative_degree
         If given, the relative degree the model must have (the plant's ``r``).
     cancel_tol
@@ -292,7 +306,7 @@ def design_model_from_control(
     ImportError
         If python-control is not installed.
     """
-    num, den = _tf_coefficients("model", model, strictly_proper=True)
+    num, den = _model_coefficients(model)
     dm = _normal_form("model", num, den, cancel_tol)
     if relative_degree is not None and dm.relative_degree != int(relative_degree):
         raise ValueError(
@@ -341,7 +355,7 @@ def controller_from_control(controller: Any) -> LinearController:
                 "controller (3) with at least one state"
             )
         return LinearController(A, B[:, 0], C[0], D[0, 0])
-    num, den = _tf_coefficients("controller", controller, strictly_proper=False)
+    num, den = _tf_coefficients("controller", controller)
     if np.all(num == 0):
         raise ValueError("`controller` is identically zero")
     k, m = num.size - 1, den.size - 1

@@ -96,7 +96,9 @@ def test_paper_reference_model(ct):
     """Abar's eigenvalues and y_l / yc = (1 - s) / (s^2 + 1.6 s + 1) (PAPER.md section 4),
     with the model and controller given as python-control objects."""
     dm, c = nj.design_from_control(
-        ct.tf(PAPER_NUM, PAPER_DEN), ct.tf([-1.0, -1.0], [1.0, 2.6]), plant=nj.CDC2002Plant()
+        ct.tf(PAPER_NUM, PAPER_DEN),
+        ct.tf([-1.0, -1.0], [1.0, 2.6]),
+        plant=nj.CDC2002Plant(),
     )
     ref = nj.reference_model(dm, c)
     np.testing.assert_allclose(sorted_eig(ref.Abar), PAPER_ABAR_EIG, atol=1e-12)
@@ -107,7 +109,10 @@ def test_paper_reference_model(ct):
     np.testing.assert_allclose(sorted_eig(ref.Abar), sorted_eig(paper_ref.Abar), atol=1e-12)
     # and to_control gives that transfer function back
     sys_ref = nj.to_control(ref)
-    assert_same_response(np.array([sys_ref(si) for si in S]).ravel(), poly_tf([-1.0, 1.0], [1.0, 1.6, 1.0]))
+    assert_same_response(
+        np.array([sys_ref(si) for si in S]).ravel(),
+        poly_tf([-1.0, 1.0], [1.0, 1.6, 1.0]),
+    )
 
 
 def test_paper_model_from_state_space(ct):
@@ -183,6 +188,17 @@ def test_control_objects_match_coefficients(ct, num, den):
     assert_same_response(np.array([back(si) for si in S]).ravel(), want)
 
 
+def test_round_off_leading_coefficients_dropped(ct):
+    """python-control arithmetic can leave a round-off leading numerator coefficient;
+    it must not turn a relative degree 1 model into a relative degree 0 one."""
+    dm = nj.design_model_from_control(ct.tf([1e-17, 1.0, -1.0], [1.0, 1.0, 0.0]))
+    assert dm.relative_degree == 1
+    assert_same_response(model_tf(dm), poly_tf(PAPER_NUM, PAPER_DEN))
+    # a model built by python-control arithmetic: (s - 1)/s * 1/(s + 1)
+    G = ct.tf([1.0, -1.0], [1.0, 0.0]) * ct.tf([1.0], [1.0, 1.0])
+    assert_same_response(model_tf(nj.design_model_from_control(G)), poly_tf(PAPER_NUM, PAPER_DEN))
+
+
 def test_controller_state_space_kept(ct):
     A = np.array([[0.0, 1.0], [-2.0, -3.0]])
     B, C, D = np.array([[0.0], [1.0]]), np.array([[1.0, 0.5]]), np.array([[-0.7]])
@@ -195,7 +211,9 @@ def test_controller_state_space_kept(ct):
     c2 = nj.controller_from_control(ct.tf([1.0, 2.0], [1.0, 3.0, 5.0]))
     np.testing.assert_allclose(float(c2.dc), 0.0)
     back = nj.to_control(c2)
-    assert_same_response(np.array([back(si) for si in S]).ravel(), poly_tf([1.0, 2.0], [1.0, 3.0, 5.0]))
+    assert_same_response(
+        np.array([back(si) for si in S]).ravel(), poly_tf([1.0, 2.0], [1.0, 3.0, 5.0])
+    )
 
 
 # -- errors -----------------------------------------------------------------------------
@@ -207,11 +225,20 @@ def _model_errors(ct):
         (ct.tf([1.0, 1.0], [1.0, 2.0]), "relative degree 0"),
         (ct.ss([[-1.0]], [[1.0]], [[1.0]], [[2.0]]), "feedthrough"),
         (ct.tf([1.0, 1.0], [1.0, 3.0, 2.0]), "cancellation"),  # (s+1)/((s+1)(s+2))
-        (ct.tf([1.0, -1.0], [1.0, 0.0, -1.0]), "cancellation"),  # an unstable cancelled pair
-        (ct.ss([[-1.0, 0.0], [0.0, -2.0]], [[1.0], [0.0]], [[1.0, 1.0]], [[0.0]]), "cancellation"),  # not minimal
+        (
+            ct.tf([1.0, -1.0], [1.0, 0.0, -1.0]),
+            "cancellation",
+        ),  # an unstable cancelled pair
+        (
+            ct.ss([[-1.0, 0.0], [0.0, -2.0]], [[1.0], [0.0]], [[1.0, 1.0]], [[0.0]]),
+            "cancellation",
+        ),  # not minimal
         (ct.tf([1.0], [1.0, 0.5], 0.1), "discrete-time"),
         (ct.tf([[[1.0], [1.0]]], [[[1.0, 1.0], [1.0, 2.0]]]), "SISO"),
-        (ct.ss(np.zeros((2, 2)), np.zeros((2, 1)), np.zeros((1, 2)), np.zeros((1, 1))), "zero transfer function"),
+        (
+            ct.ss(np.zeros((2, 2)), np.zeros((2, 1)), np.zeros((1, 2)), np.zeros((1, 1))),
+            "zero transfer function",
+        ),
         (ct.tf([0.0], [1.0, 1.0]), "identically zero"),
     ]
 
@@ -228,7 +255,11 @@ def test_relative_degree_and_order_must_fit_the_plant(ct):
     with pytest.raises(ValueError, match=r"`model` has relative degree r=2.*r=1 is needed"):
         nj.design_from_control(ct.tf([1.0], [1.0, 1.0, 1.0]), ct.tf([1.0], [1.0, 1.0]), plant=plant)
     with pytest.raises(ValueError, match=r"`model` has order m=4, more than the `plant`'s n=3"):
-        nj.design_from_control(ct.tf([1.0, 1.0, 1.0, 1.0], [1.0, 2.0, 3.0, 4.0, 5.0]), ct.tf([1.0], [1.0, 1.0]), plant=plant)
+        nj.design_from_control(
+            ct.tf([1.0, 1.0, 1.0, 1.0], [1.0, 2.0, 3.0, 4.0, 5.0]),
+            ct.tf([1.0], [1.0, 1.0]),
+            plant=plant,
+        )
     with pytest.raises(ValueError, match=r"`model` has relative degree r=1.*r=3 is needed"):
         nj.design_model_from_control(ct.tf(PAPER_NUM, PAPER_DEN), relative_degree=3)
 
@@ -237,7 +268,10 @@ def test_controller_errors_name_the_argument(ct):
     cases = [
         (ct.tf([1.0, 0.0, 1.0], [1.0, 1.0]), "improper"),
         (ct.tf([2.0], [1.0]), "static gain"),
-        (ct.ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[2.0]]), "static gain"),
+        (
+            ct.ss(np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), [[2.0]]),
+            "static gain",
+        ),
         (ct.tf([1.0], [1.0, 1.0], True), "discrete-time"),
         (ct.tf([[[1.0]], [[1.0]]], [[[1.0, 1.0]], [[1.0, 2.0]]]), "SISO"),
         (ct.tf([0.0], [1.0, 1.0]), "identically zero"),
