@@ -146,7 +146,12 @@ class ClosedLoop(eqx.Module):
         e = yc - y_meas
         u_ec = self.controller.output(x.controller, e)
         nc = self.controller.order
-        z = jnp.concatenate([jnp.reshape(y_ref - y_meas, (1,)), x.reference[-nc:] - x.controller])
+        z = jnp.concatenate(
+            [
+                jnp.reshape(y_ref - y_meas, (1,)),
+                x.reference[x.reference.shape[0] - nc :] - x.controller,
+            ]
+        )  # x_cl - xc; nc may be 0
         if self.network_enabled:
             u_nn = self.network.output(x.M, x.N, held.eta)
         else:

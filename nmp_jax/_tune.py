@@ -358,12 +358,16 @@ def _tune_step(objective, optimizer, theta, opt_state):
 
 @dataclasses.dataclass
 class TuneResult:
-    """The tuned scenario, the final ``theta`` and the history of the loop."""
+    """The final iterate (``scenario``, ``theta``), the best one seen (lowest training
+    loss: ``best_scenario``, ``best_theta`` at step ``best_step``) and the history."""
 
     scenario: Scenario
     theta: dict[str, jax.Array]
     history: dict[str, list]
     tunables: tuple[Tunable, ...]
+    best_theta: dict[str, jax.Array]
+    best_scenario: Scenario
+    best_step: int
 
 
 def tune(
@@ -433,11 +437,14 @@ def tune(
 
         bar = tqdm(total=steps, initial=start, desc="tune", unit="step")
     best = min(history["loss"]) if history["loss"] else math.inf
+    best_step = int(np.argmin(history["loss"])) if history["loss"] else 0
+    best_theta = None
     since_best = 0
     t0 = time.perf_counter()
     for i in range(start, steps):
         new_theta, new_opt_state, loss, gnorm = step(theta, opt_state)
         loss = float(loss)
+        theta_before = theta
         # the loss belongs to theta (before the update)
         history["loss"].append(loss)
         history["params"].append(parameter_values(objective.tunables, theta))
@@ -459,17 +466,30 @@ def tune(
             bar.set_postfix(loss=f"{loss:.5g}")
         if callback is not None:
             callback(i, loss)
-        if loss < best - min_delta:
-            best, since_best = loss, 0
-        else:
-            since_best += 1
-            if patience is not None and since_best >= patience:
-                break
+        # early stopping counts steps without an improvement of more than min_delta
+        since_best = 0 if loss < best - min_delta else since_best + 1
+        if loss < best:
+            best, best_step, best_theta = loss, i, theta_before
+        if patience is not None and since_best >= patience:
+            break
     if bar is not None:
         bar.close()
     tuned = apply_theta(objective.scenario, objective.tunables, theta)
+    if best_theta is None and history["params"]:  # resumed past the best: rebuild it
+        best_theta = {
+            t.path: t.to_theta(jnp.asarray(history["params"][best_step][t.path], float))
+            for t in objective.tunables
+        }
+    elif best_theta is None:  # no step taken
+        best_theta = theta
     return TuneResult(
-        scenario=tuned, theta=theta, history=history, tunables=tuple(objective.tunables)
+        scenario=tuned,
+        theta=theta,
+        history=history,
+        tunables=tuple(objective.tunables),
+        best_theta=best_theta,
+        best_scenario=apply_theta(objective.scenario, objective.tunables, best_theta),
+        best_step=best_step,
     )
 
 

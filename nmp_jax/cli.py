@@ -247,7 +247,12 @@ def cmd_tune(args) -> int:
         objective, steps=args.steps, optimizer=optax.adam(args.lr), patience=args.patience,
         out=out, resume=not args.no_resume, progress=not args.no_progress,
     )  # fmt: skip
-    tuned = result.scenario
+    # the final iterate, unless an earlier step had a lower training loss
+    final_loss = float(value(objective, result.theta))
+    best_loss = result.history["loss"][result.best_step] if result.history["loss"] else final_loss
+    use_final = final_loss <= best_loss
+    tuned = result.scenario if use_final else result.best_scenario
+    chosen_theta = result.theta if use_final else result.best_theta
     (out / "tuned.toml").write_text(nj.scenario_to_toml(tuned))
     plots.tuning_loss(result.history).savefig(out / "loss.png", dpi=120)
     before, after = nj.run(tuned_in), nj.run(tuned)
@@ -256,10 +261,12 @@ def cmd_tune(args) -> int:
     ).savefig(out / "responses.png", dpi=120)
     report |= {
         "initial_loss": result.history["loss"][0],
-        "final_loss": float(value(objective, result.theta)),
+        "final_loss": final_loss,
+        "chosen": "final iterate" if use_final else f"best step {result.best_step}",
+        "chosen_loss": min(final_loss, best_loss),
         "steps": len(result.history["loss"]),
         "initial_params": result.history["params"][0],
-        "tuned_params": nj._tune.parameter_values(result.tunables, result.theta),
+        "tuned_params": nj._tune.parameter_values(result.tunables, chosen_theta),
         "nominal_scenario_rms": {
             "default": float(nj.tracking_rms(before)),
             "tuned": float(nj.tracking_rms(after)),

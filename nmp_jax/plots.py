@@ -56,7 +56,8 @@ def output_response(
     Parameters
     ----------
     runs
-        Label -> result; the first run's ``y_ref`` is drawn as the reference model.
+        Label -> result; ``y_ref`` of the run that stays finite longest is drawn as the
+        reference model.
     title
         Figure title.
     t_max
@@ -64,7 +65,8 @@ def output_response(
     """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4))
-    first = next(iter(runs.values()))
+    # the reference from the run that stayed finite longest (a diverged run's is NaN)
+    first = max(runs.values(), key=lambda r: int(np.isfinite(np.asarray(r.y_ref)).sum()))
     ax.plot(first.t, first.yc, color="0.7", lw=1, label="$y_c$ (command)")
     ax.plot(first.t, first.y_ref, "k--", lw=1.5, label="$y_m$ (reference model)")
     for label, r in runs.items():

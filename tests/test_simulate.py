@@ -6,6 +6,8 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import dataclasses
+
 import numpy as np
 import pytest
 from helpers import (
@@ -357,3 +359,27 @@ def test_save_every_keeps_every_nth_sample():
             rtol=1e-12,
             atol=1e-14,
         )
+
+
+def test_static_controller_runs():
+    # nc = 0: u_ec = dc (yc - y), z is just y_ref - y; plant = model, so y = y_ref
+    dc = 0.4
+    lin = dict(F0=[[-1.0]], g0=[1.0], h0=[1.0], a=[-1.0], b=1.0)
+    s = nj.Scenario(
+        controller=nj.LinearController(np.zeros((0, 0)), np.zeros(0), np.zeros(0), dc),
+        compensator=nj.CompensatorConfig(enabled=False),
+        plant=nj.LinearNormalFormPlant(**lin),
+        model=nj.DesignModel(**lin),
+        command=nj.Command(kind="step", amplitude=1.0),
+    )
+    s = dataclasses.replace(
+        s, simulation=nj.SimulationConfig(t1=120.0), network=dataclasses.replace(s.network, window=2)
+    )
+    r = nj.run(s, network_enabled=False)
+    assert r.status_name == "finished"
+    # slowest closed-loop pole -0.18: settled to 1e-9 by t = 120. Independent steady
+    # state of x = [xi; z]: xi' = -xi + z + dc (1 - xi), z' = -z + xi
+    Acl = np.array([[-1.0 - dc, 1.0], [1.0, -1.0]])
+    x_ss = np.linalg.solve(Acl, -np.array([dc, 0.0]))
+    np.testing.assert_allclose(float(r.y[-1]), x_ss[0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.y), np.asarray(r.y_ref), atol=1e-12)

@@ -189,3 +189,12 @@ def test_untunable_parameters_are_named(overrides, name, match):
     with pytest.raises(nj.ScenarioError, match=match) as e:
         resolve_tunables(sc, [name])
     assert name in str(e.value)
+
+
+def test_tune_keeps_the_best_iterate(tmp_path, all_params):
+    obj, theta, _, _ = all_params
+    res = tune(obj, steps=3, optimizer=OPT, patience=None, progress=False)
+    losses = res.history["loss"]
+    assert res.best_step == int(np.argmin(losses))
+    np.testing.assert_allclose(float(value(obj, res.best_theta)), min(losses), rtol=1e-12)
+
