@@ -3,11 +3,11 @@ invariants of the loop, vmap/jit, gradients, and the divergence status."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import dataclasses
-
 import numpy as np
 import pytest
 from helpers import (
