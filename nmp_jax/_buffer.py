@@ -46,7 +46,7 @@ class RingBuffer(eqx.Module):
         return self.values[idx, channel]
 
 
-def buffer_length(window: int, relative_degree: int, stride: int) -> int:
-    """Samples to keep for (15): ``y`` needs ``window`` taps ``stride`` apart."""
-    del relative_degree  # u needs fewer taps (window - r) than y, so y sets the length
+def buffer_length(window: int, stride: int) -> int:
+    """Samples to keep for (15): ``y`` needs ``window`` taps ``stride`` apart (``u``
+    needs ``window - r``, fewer)."""
     return (window - 1) * stride + 1

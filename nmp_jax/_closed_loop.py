@@ -96,7 +96,7 @@ class ClosedLoop(eqx.Module):
 
     # -- the sample update -------------------------------------------------------
     def initial_buffer(self) -> RingBuffer:
-        length = buffer_length(self.window, self.model.relative_degree, self.delay_steps)
+        length = buffer_length(self.window, self.delay_steps)
         return RingBuffer.zeros(length, 2, self.plant_x0.dtype)
 
     def initial_state(self) -> LoopState:

@@ -76,7 +76,9 @@ def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args):
                 needed[j] = needed[j] or bool(a[i][j] != 0)
 
     def combine(coeffs, ks):
-        terms = [(float(w), k) for w, k in zip(coeffs, ks, strict=False) if w != 0 and k is not None]
+        terms = [
+            (float(w), k) for w, k in zip(coeffs, ks, strict=False) if w != 0 and k is not None
+        ]
         if not terms:
             return y0
         return jax.tree_util.tree_map(

@@ -194,9 +194,9 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
         if p.kind == "structural":
             structural.append(p)
         elif p.kind == "grid":
-            (path,) = _numeric_paths(scenario, p.path) if not p.path.endswith("*") else [None]
-            if path is None:
+            if p.path.endswith("*"):
                 raise ScenarioError(p.path, "a grid needs one setting, not a wildcard")
+            (path,) = _numeric_paths(scenario, p.path)
             grids.append((path, tuple(float(v) for v in p.values)))
         else:
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]

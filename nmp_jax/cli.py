@@ -192,7 +192,6 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    import jax
     import optax
 
     import nmp_jax as nj
@@ -292,7 +291,6 @@ def cmd_tune(args) -> int:
     print(
         f"wrote {out / 'history.json'}, {out / 'tuned.toml'}, {out / 'report.json'}, {out / 'loss.png'}, {out / 'responses.png'}"
     )
-    del jax
     return 0
 
 
