@@ -21,7 +21,7 @@ from ._compensator import Compensator, augmented_error_matrix
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
 from ._disturbance import Disturbance
 from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
-from ._network import AdaptiveElement
+from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
 from ._plant import AbstractPlant
 
@@ -92,7 +92,7 @@ class ClosedLoop(eqx.Module):
     @property
     def n_eta(self) -> int:
         """Length of (15): ``1 + (n1 - r) + n1``."""
-        return 1 + (self.window - self.model.relative_degree) + self.window
+        return eta_length(self.window, self.model.relative_degree)
 
     # -- the sample update -------------------------------------------------------
     def initial_buffer(self) -> RingBuffer:
@@ -339,7 +339,7 @@ def assemble(
     Q = jnp.eye(ne, dtype=A.dtype) if Q is None else jnp.asarray(Q, A.dtype)
     if Q.shape != (ne, ne):
         raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
-    n_eta = 1 + (window - model.relative_degree) + window
+    n_eta = eta_length(window, model.relative_degree)
     M0, N0 = jnp.asarray(M0), jnp.asarray(N0)
     if N0.shape != (n_eta, network.hidden):
         raise ValueError(f"network `N0` must have shape {(n_eta, network.hidden)}, got {N0.shape}.")

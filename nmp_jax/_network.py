@@ -10,6 +10,11 @@ from jaxtyping import Array, ArrayLike, PRNGKeyArray
 from ._fields import numeric
 
 
+def eta_length(window: int, relative_degree: int) -> int:
+    """Length of the network input (15): ``1 + (n1 - r) + n1``."""
+    return 1 + (window - relative_degree) + window
+
+
 class AdaptiveElement(eqx.Module):
     """The adaptive element: ``u_NN = M^T sigma(N^T eta)`` (16), adapted by (22).
 

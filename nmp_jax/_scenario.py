@@ -26,7 +26,7 @@ from ._design import DesignModel, LinearController, reference_model
 from ._disturbance import Disturbance
 from ._fields import numeric
 from ._linear import eigenvalues
-from ._network import AdaptiveElement, initial_weights
+from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
 from ._plant import AbstractPlant, CDC2002Plant
 from ._simulate import Result, SimulationConfig, simulate
@@ -229,7 +229,7 @@ def build(
     net = scenario.network
     D = scenario.delay_steps
     r = scenario.model.relative_degree
-    n_eta = 1 + (net.window - r) + net.window
+    n_eta = eta_length(net.window, r)
     if net.N0 is None or net.M0 is None:
         M0, N0 = initial_weights(
             net.hidden, n_eta, net.init_scale, key=jax.random.PRNGKey(net.init_seed)
@@ -525,7 +525,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         network.window >= plant.order,
         f"window n1={network.window} is smaller than the plant order n={plant.order}; (15) needs n1 >= n",
     )
-    n_eta = 1 + (network.window - plant.relative_degree) + network.window
+    n_eta = eta_length(network.window, plant.relative_degree)
     if network.N0 is not None:
         _require(
             "network.N0",
