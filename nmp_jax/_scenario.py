@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._buffer import buffer_length
 from ._closed_loop import ClosedLoop, assemble
 from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
@@ -36,6 +37,11 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+
+#: largest ``len(eta) x n2`` (entries of ``N``) and ring-buffer length a scenario may ask for
+MAX_WEIGHTS = 10**6
+MAX_BUFFER = 10**6
 
 
 class ScenarioError(ValueError):
@@ -396,7 +402,10 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     try:
         simulation = SimulationConfig(**sim)
     except ValueError as e:
-        raise ScenarioError("simulation", str(e)) from None
+        # SimulationConfig's messages open with the offending field in backticks
+        name = str(e).split("`")[1] if str(e).startswith("`") else ""
+        known = name in SCHEMA["simulation"]
+        raise ScenarioError(f"simulation.{name}" if known else "simulation", str(e)) from None
     try:
         simulation.num_samples(Ts)
     except ValueError as e:
@@ -611,6 +620,21 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         sample_period=Ts,
         plant_x0=x0,
     )
+    # sizes beyond any sensible scenario (typos): refused before they exhaust memory
+    n_eta = eta_length(network.window, plant.relative_degree)
+    _require(
+        "network.hidden",
+        n_eta * network.hidden <= MAX_WEIGHTS,
+        f"hidden={network.hidden} with window n1={network.window} gives "
+        f"{n_eta * network.hidden} weights in N, more than {MAX_WEIGHTS}",
+    )
+    length = buffer_length(network.window, scenario.delay_steps)
+    _require(
+        "network.delay",
+        length <= MAX_BUFFER,
+        f"d/Ts={scenario.delay_steps} with window n1={network.window} needs a ring buffer "
+        f"of {length} samples, more than {MAX_BUFFER}",
+    )
     validate(scenario)
     return scenario
 
@@ -685,20 +709,29 @@ def validate(scenario: Scenario) -> None:
             np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0,
             "must be symmetric positive semi-definite",
         )
-    loop = build(scenario, checks=False)
-    for ok, message in loop.design_checks():
+    checks, finite = _design_verdicts(scenario)
+    for ok, message in checks:
         if not bool(ok):
             section = message.split(":")[0]
             key = _CHECK_KEYS.get(section, section)
             if section == "observer" and scenario.observer.K is None:
                 key = "observer.speed"
             raise ScenarioError(key, message.split(": ", 1)[1])
-    for name in ("P", "M0", "N0"):
+    for name, ok in finite.items():
         _require(
             {"P": "lyapunov.Q", "M0": "network.M0", "N0": "network.N0"}[name],
-            bool(jnp.all(jnp.isfinite(getattr(loop, name)))),
+            bool(ok),
             f"the design produced a non-finite {name}",
         )
+
+
+@eqx.filter_jit
+def _design_verdicts(scenario: Scenario) -> tuple[list[tuple[Array, str]], dict[str, Array]]:
+    # compiled once per scenario structure: a sweep or a fuzzer validates many
+    # scenarios, and the eager design costs ~0.4 s of op-by-op dispatch each
+    loop = build(scenario, checks=False)
+    finite = {name: jnp.all(jnp.isfinite(getattr(loop, name))) for name in ("P", "M0", "N0")}
+    return loop.design_checks(), finite
 
 
 def load_scenario(path: str | Path) -> Scenario:

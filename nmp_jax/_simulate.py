@@ -42,6 +42,11 @@ class Status(enum.IntEnum):
         return self.name.lower()
 
 
+#: limits of :class:`SimulationConfig`
+MAX_SUBSTEPS = 1000
+MAX_SAMPLES = 2**31 - 1
+
+
 class SimulationConfig(eqx.Module):
     """How to integrate: horizon, solver, step, divergence bound. All static.
 
@@ -102,6 +107,12 @@ class SimulationConfig(eqx.Module):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be a positive integer, got {v!r}.")
+        if self.substeps > MAX_SUBSTEPS:
+            # the fixed steps of an interval are unrolled into the compiled program
+            raise ValueError(
+                f"`substeps` must be at most {MAX_SUBSTEPS}, got {self.substeps}; for finer "
+                "steps use `adaptive = true`."
+            )
         if self.checkpoints is not None and (
             isinstance(self.checkpoints, bool)
             or not isinstance(self.checkpoints, int)
@@ -120,6 +131,11 @@ class SimulationConfig(eqx.Module):
             raise ValueError(
                 f"`t1`={self.t1} is not a whole number of sample periods "
                 f"(`sample_period`={sample_period})."
+            )
+        if K > MAX_SAMPLES:
+            raise ValueError(
+                f"`t1`={self.t1} is {float(K):.3g} sample periods, more than {MAX_SAMPLES} "
+                "(sample indices are 32-bit)."
             )
         if K % self.save_every:
             raise ValueError(

@@ -1,7 +1,8 @@
 """Command line: ``nmp-jax simulate | reproduce | sweep | tune``.
 
-Errors in the input are printed as one line naming the key, with exit status 2; no
-traceback.
+Errors in the input (and unreadable or unwritable paths) are printed as one line naming
+the key or path, with exit status 2; an unexpected error is one line with exit status 1
+(``NMP_JAX_TRACEBACK=1`` shows its traceback). Never a traceback by default.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import replace
@@ -381,9 +383,24 @@ def main(argv: list[str] | None = None) -> int:
         # shape and structure checks of the library name their argument too
         print(f"nmp-jax: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        # an unreadable input or unwritable --out: name the path
+        where = e.filename if e.filename is not None else ""
+        print(f"nmp-jax: error: {where}: {e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("nmp-jax: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # noqa: BLE001 - the command line never shows a traceback
+        if os.environ.get("NMP_JAX_TRACEBACK"):
+            raise
+        first = (str(e).strip().splitlines() or [""])[0]
+        print(
+            f"nmp-jax: internal error: {type(e).__name__}: {first} "
+            "(set NMP_JAX_TRACEBACK=1 for the traceback, and please report it)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

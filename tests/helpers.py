@@ -112,9 +112,7 @@ def paper_scenario(**overrides) -> nj.Scenario:
 build_jit = eqx.filter_jit(nj.build)
 
 
-def simulate_scenario(
-    scenario: nj.Scenario, *, network_enabled: bool | None = None
-) -> nj.Result:
+def simulate_scenario(scenario: nj.Scenario, *, network_enabled: bool | None = None) -> nj.Result:
     """``simulate(build(scenario))``, with a jit-compiled build."""
     loop = build_jit(scenario, network_enabled=network_enabled)
     return nj.simulate(loop, scenario.simulation)
@@ -199,9 +197,7 @@ class NominalLoopODE:
     d_dc: np.ndarray | None = None
 
     @classmethod
-    def from_loop(
-        cls, loop: nj.ClosedLoop, command: Callable[[float], float]
-    ) -> NominalLoopODE:
+    def from_loop(cls, loop: nj.ClosedLoop, command: Callable[[float], float]) -> NominalLoopODE:
         obs = loop.observer
         kw = dict(
             command=command,
@@ -310,9 +306,7 @@ def reference_step_response(t, amplitude=1.0):
     y(t) = 1 - exp(-0.8 t) (cos 0.6 t + 3 sin 0.6 t).
     """
     t = np.asarray(t, float)
-    return amplitude * (
-        1.0 - np.exp(-0.8 * t) * (np.cos(0.6 * t) + 3.0 * np.sin(0.6 * t))
-    )
+    return amplitude * (1.0 - np.exp(-0.8 * t) * (np.cos(0.6 * t) + 3.0 * np.sin(0.6 * t)))
 
 
 def sorted_eigs(A) -> np.ndarray:
@@ -336,9 +330,7 @@ def loop_state(loop: nj.ClosedLoop, **parts) -> nj.LoopState:
     """``loop.initial_state()`` with some parts replaced (arrays)."""
     x = loop.initial_state()
     for name, value in parts.items():
-        x = eqx.tree_at(
-            lambda s, name=name: getattr(s, name), x, jax.numpy.asarray(value, float)
-        )
+        x = eqx.tree_at(lambda s, name=name: getattr(s, name), x, jax.numpy.asarray(value, float))
     return x
 
 
@@ -350,3 +342,119 @@ def central_fd_richardson(f: Callable, x, h) -> np.ndarray:
     d1 = central_fd(f, x, h)
     d2 = central_fd(f, x, np.asarray(h, float) / 2)
     return (4.0 * d2 - d1) / 3.0
+
+
+# --------------------------------------------------------------------------------------
+# Bad inputs: one table, used by the API tests (test_scenario.py) and the command-line
+# tests (test_reliability.py). Each is independently bad; see the checks beside them.
+# --------------------------------------------------------------------------------------
+
+NAN, INF = float("nan"), float("inf")
+NO_COMP = {"enabled": False}
+# an observer gain that destabilises Abar - K Cbar (checked below with numpy)
+BAD_K = [[-5.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+
+# (id, data, expected key, a fragment of the message)
+BAD_DICTS = [
+    ("unknown-section", {"plnt": {"xi_xi": -2.0}}, "plnt", "unknown section"),
+    ("unknown-key", {"network": {"Fgain": 1.0}}, "network.Fgain", "unknown key"),
+    ("section-not-table", {"network": 3}, "network", "table"),
+    ("array-of-tables", {"network": [{"F": 1.0}]}, "network", "table"),
+    ("type-float", {"simulation": {"t1": "long"}}, "simulation.t1", "number"),
+    ("type-int", {"network": {"hidden": 2.5}}, "network.hidden", "integer"),
+    ("type-bool", {"network": {"enabled": 1}}, "network.enabled", "true or false"),
+    ("type-str", {"command": {"kind": 3}}, "command.kind", "string"),
+    ("type-matrix", {"network": {"N0": "abc"}}, "network.N0", "matrix"),
+    ("ragged-matrix", {"network": {"N0": [[1.0, 2.0], [3.0]]}}, "network.N0", "matrix"),
+    ("matrix-given-vector", {"network": {"N0": [1.0, 2.0]}}, "network.N0", "2-D"),
+    ("shape-K", {"observer": {"K": [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, "observer.K", "(6, 5)"),
+    ("shape-K-nocomp", {"observer": {"K": [[1.0]]}, "compensator": NO_COMP}, "observer.K", "(3, 2)"),
+    ("shape-Q", {"lyapunov": {"Q": np.eye(3).tolist()}}, "lyapunov.Q", "(6, 6)"),
+    ("shape-N0", {"network": {"N0": np.zeros((5, 10)).tolist()}}, "network.N0", "(6, 10)"),
+    ("shape-M0", {"network": {"M0": [0.0] * 10}}, "network.M0", "11"),
+    ("nan-float", {"network": {"F": NAN}}, "network.F", "finite"),
+    ("inf-float", {"simulation": {"t1": INF}}, "simulation.t1", "finite"),
+    ("-inf-plant", {"plant": {"xi_z1": -INF}}, "plant.xi_z1", "finite"),
+    ("nan-matrix", {"observer": {"K": [[NAN, 0.0], [0.0, 0.0], [0.0, 0.0]]}, "compensator": NO_COMP}, "observer.K", "finite"),
+    ("F-zero", {"network": {"F": 0.0}}, "network.F", "> 0"),
+    ("F-negative", {"network": {"F": -1.0}}, "network.F", "> 0"),
+    ("G-zero", {"network": {"G": 0.0}}, "network.G", "> 0"),
+    ("G-negative", {"network": {"G": -3.0}}, "network.G", "> 0"),
+    ("k-negative", {"network": {"k": -0.1}}, "network.k", ">= 0"),
+    ("delay-not-multiple", {"network": {"delay": 0.015}}, "network.delay", "multiple"),
+    ("delay-below-Ts", {"network": {"delay": 0.004}}, "network.delay", "multiple"),
+    ("delay-vs-sample-period", {"simulation": {"sample_period": 0.03}}, "network.delay", "multiple"),
+    ("window-below-order", {"network": {"window": 2}}, "network.window", "plant order"),
+    ("t1-zero", {"simulation": {"t1": 0.0}}, "simulation.t1", "> 0"),
+    ("t1-negative", {"simulation": {"t1": -1.0}}, "simulation.t1", "> 0"),
+    ("Q-negative", {"lyapunov": {"Q": (-np.eye(3)).tolist()}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("Q-indefinite", {"lyapunov": {"Q": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("Q-nonsymmetric", {"lyapunov": {"Q": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
+    ("observer-K-unstable", {"observer": {"K": BAD_K}, "compensator": NO_COMP}, "observer.K", "Hurwitz"),
+    ("observer-speed-one", {"observer": {"speed": 1.0}}, "observer.speed", "!= 1"),
+    ("type-Q", {"lyapunov": {"Q": "identity"}}, "lyapunov.Q", "matrix"),
+    ("type-K", {"observer": {"K": 3.0}}, "observer.K", "2-D"),
+    ("type-M0", {"network": {"M0": "zeros"}}, "network.M0", "vector"),
+    ("shape-M0-matrix", {"network": {"M0": [[0.0] * 11]}}, "network.M0", "1-D"),
+    ("unknown-solver", {"simulation": {"solver": "rk5"}}, "simulation.solver", "one of"),
+    ("adaptive-rk4", {"simulation": {"adaptive": True}}, "simulation.solver", "error estimate"),
+    ("unknown-command", {"command": {"kind": "triangle"}}, "command.kind", "one of"),
+    ("unknown-variant", {"observer": {"variant": "exact"}}, "observer.variant", "one of"),
+    ("sample-period-zero", {"simulation": {"sample_period": 0.0}}, "simulation.sample_period", "> 0"),
+    ("substeps-zero", {"simulation": {"substeps": 0}}, "simulation.substeps", ">= 1"),
+    ("substeps-huge", {"simulation": {"substeps": 10**6}}, "simulation.substeps", "at most"),
+    ("t1-not-multiple", {"simulation": {"t1": 0.005}}, "simulation.t1", "whole number"),
+    ("t1-huge", {"simulation": {"t1": 1e300}}, "simulation.t1", "32-bit"),
+    ("save-every-not-divisor", {"simulation": {"save_every": 7}}, "simulation.save_every", "divide"),
+    ("hidden-zero", {"network": {"hidden": 0}}, "network.hidden", ">= 1"),
+    ("hidden-huge", {"network": {"hidden": 10**9}}, "network.hidden", "weights"),
+    ("window-huge", {"network": {"window": 10**6}}, "network.hidden", "weights"),
+    ("delay-huge", {"network": {"delay": 1e5}}, "network.delay", "ring buffer"),
+    ("command-period-zero", {"command": {"period": 0.0}}, "command.period", "> 0"),
+    ("amplitude-nan", {"command": {"amplitude": NAN}}, "command.amplitude", "finite"),
+    ("x0-shape", {"plant": {"initial_state": [1.0]}}, "plant.initial_state", "3"),
+    ("x0-inf", {"plant": {"initial_state": [INF, 0.0, 0.0]}}, "plant.initial_state", "finite"),
+    ("noise-negative", {"disturbance": {"noise_std": -1.0}}, "disturbance.noise_std", ">= 0"),
+    ("saturation-zero", {"disturbance": {"saturation": 0.0}}, "disturbance.saturation", "> 0"),
+    ("fault-coefficient", {"fault": {"coefficient": "nope", "time": 1.0}}, "fault.coefficient", "one of"),
+    ("fault-without-coefficient", {"fault": {"time": 1.0}}, "fault", "coefficient"),
+    ("model-b-zero", {"model": {"b": 0.0}}, "model.b", "nonzero"),
+    ("model-F0-not-square", {"model": {"F0": [[1.0, 2.0]]}}, "model.F0", "square"),
+    ("controller-improper", {"controller": {"num": [1.0, 1.0, 1.0], "den": [1.0, 2.6]}}, "controller.num", "improper"),
+    ("controller-half", {"controller": {"den": [1.0, 2.6]}}, "controller", "both num and den"),
+    ("compensator-partial", {"compensator": {"A": [[1.0]]}}, "compensator", "all of A, B, c, d"),
+    ("lqr-R-zero", {"compensator": {"lqr_R": 0.0}}, "compensator.lqr_R", "> 0"),
+    ("init-seed-huge", {"network": {"init_seed": 2**40}}, "network.init_seed", "2**31"),
+]  # fmt: skip
+
+# controllers that do not stabilise the design model (Abar not Hurwitz, checked below)
+BAD_CONTROLLERS = [
+    (
+        "tf-wrong-sign",
+        {"controller": {"num": [1.0, 1.0], "den": [1.0, 2.6]}},
+        (-2.6, 1.0, -1.6, 1.0),
+    ),
+    (
+        "ss-wrong-dc",
+        {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": 1.0}},
+        (-2.6, 1.0, 1.6, 1.0),
+    ),
+    (
+        "ss-unstable-Ac",
+        {"controller": {"Ac": [[0.5]], "bc": [0.0], "cc": [0.0], "dc": -1.0}},
+        (0.5, 0.0, 0.0, -1.0),
+    ),
+]
+
+
+# explicit compensator A = 1 (unstable), B = c = d = 0: L = diag(Abar, 1), not Hurwitz
+UNSTABLE_COMP = {"A": [[1.0]], "B": [[0.0, 0.0]], "c": [0.0], "d": [0.0, 0.0]}
+
+
+MALFORMED_TOML = {
+    "bad-header": "[network\nF = 1.0",
+    "bad-value": "[network]\nF = = 2.0",
+    "unterminated-string": 'x = "unterminated',
+    "duplicate-key": "[network]\nF = 1.0\nF = 2.0",
+    "binary": "\x00\x01\x02",
+}

@@ -49,16 +49,12 @@ def test_separation_principle(lqr_R, ltr_q):
     np.testing.assert_allclose(np.asarray(comp.c_dc), -K, rtol=1e-9, atol=1e-11)
     np.testing.assert_allclose(np.asarray(comp.B_dc), Lf, rtol=1e-9, atol=1e-11)
     L = np.asarray(
-        nj.augmented_error_matrix(
-            jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp
-        )
+        nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp)
     )
     expected = np.r_[
         np.linalg.eigvals(ABAR - np.outer(BBAR, K)), np.linalg.eigvals(ABAR - Lf @ CBAR)
     ]
-    assert (
-        match_multisets(np.linalg.eigvals(L), expected) < 1e-7 * np.abs(expected).max()
-    )
+    assert match_multisets(np.linalg.eigvals(L), expected) < 1e-7 * np.abs(expected).max()
 
 
 def test_loop_uses_the_designed_compensator():
@@ -91,13 +87,9 @@ def test_augmented_error_matrix_is_26():
         d_dc=jnp.asarray(d),
     )
     L = np.asarray(
-        nj.augmented_error_matrix(
-            jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp
-        )
+        nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp)
     )
-    expected = np.block(
-        [[ABAR + np.outer(BBAR, d @ CBAR), np.outer(BBAR, c)], [Bd @ CBAR, Ad]]
-    )
+    expected = np.block([[ABAR + np.outer(BBAR, d @ CBAR), np.outer(BBAR, c)], [Bd @ CBAR, Ad]])
     np.testing.assert_allclose(L, expected, rtol=1e-14, atol=1e-14)
     # and the compensator's own equations (24)
     x, z = rng.standard_normal(nd), rng.standard_normal(p)
@@ -122,18 +114,14 @@ def test_loop_error_dynamics_are_19_and_26(compensator):
     L is built by hand from the paper's Abar and the compensator's matrices; u_NN from
     NumPy; Delta1, Delta2 from the stated formulas. The command yc(t) must cancel.
     """
-    s = paper_scenario(
-        compensator={"enabled": compensator}, network={"M0": ADAPTIVE_M0}
-    )
+    s = paper_scenario(compensator={"enabled": compensator}, network={"M0": ADAPTIVE_M0})
     loop = build_jit(s)
     rng = np.random.default_rng(1)
     nd = 3 if compensator else 0
     if compensator:
         c = loop.compensator
         Ad, Bd, cd, dd = (np.asarray(m) for m in (c.A_dc, c.B_dc, c.c_dc, c.d_dc))
-        L = np.block(
-            [[ABAR + np.outer(BBAR, dd @ CBAR), np.outer(BBAR, cd)], [Bd @ CBAR, Ad]]
-        )
+        L = np.block([[ABAR + np.outer(BBAR, dd @ CBAR), np.outer(BBAR, cd)], [Bd @ CBAR, Ad]])
     else:
         L = ABAR
     b_a, B_a = np.r_[BBAR, np.zeros(nd)], np.r_[BZ, np.zeros(nd)]
@@ -154,9 +142,7 @@ def test_loop_error_dynamics_are_19_and_26(compensator):
             jnp.asarray(5), loop.initial_buffer(), x, jnp.asarray(rng.uniform(-1, 1))
         )
         xdot = loop.vector_field(t, x, held)
-        E, Edot = jax.jvp(
-            lambda x, t=t, held=held: loop.signals(t, x, held).E, (x,), (xdot,)
-        )
+        E, Edot = jax.jvp(lambda x, t=t, held=held: loop.signals(t, x, held).E, (x,), (xdot,))
         E, Edot = np.asarray(E), np.asarray(Edot)
         xp = np.asarray(x.plant)
         eta = np.asarray(held.eta)

@@ -78,18 +78,14 @@ def test_reference_model_transfer_function(paper_ref):
     # scipy's view: the cubic ss2tf has the extra (s+1) that cancels
     num, den = scipy.signal.ss2tf(A, b[:, None], c[None, :], [[0.0]])
     np.testing.assert_allclose(den, np.polymul([1, 1.6, 1], [1, 1]), atol=1e-12)
-    np.testing.assert_allclose(
-        num[0], [0.0, -1.0, 0.0, 1.0], atol=1e-12
-    )  # (1 - s)(s + 1)
+    np.testing.assert_allclose(num[0], [0.0, -1.0, 0.0, 1.0], atol=1e-12)  # (1 - s)(s + 1)
 
 
 def test_design_model_transfer_function():
     # (28)/(29): yl/u = (s - 1)/(s (s + 1)); a non-minimum-phase zero at +1
     m = nj.Scenario().model
     Am, bm, cm, Bz = (np.asarray(x) for x in m.matrices())
-    A = np.block(
-        [[Am, Bz], [np.asarray(m.g0)[:, None] * cm[None, :], np.asarray(m.F0)]]
-    )
+    A = np.block([[Am, Bz], [np.asarray(m.g0)[:, None] * cm[None, :], np.asarray(m.F0)]])
     np.testing.assert_allclose(A, [[-2.0, -1.0], [2.0, 1.0]], atol=0)
     b = np.r_[bm, 0.0]
     c = np.r_[cm, 0.0]
@@ -120,9 +116,7 @@ def test_reference_model_general_matches_closed_loop_of_design_model():
     # Abar is the design model (2) closed by (3): compare with a hand-built interconnection
     rng = np.random.default_rng(0)
     m = nj.DesignModel(F0=[[-0.5]], g0=[1.0], h0=[0.7], a=[-1.0, -2.0], b=1.5)
-    ctl = nj.LinearController(
-        Ac=[[-3.0, 0.2], [0.0, -1.0]], bc=[1.0, 0.5], cc=[0.3, -0.4], dc=-0.8
-    )
+    ctl = nj.LinearController(Ac=[[-3.0, 0.2], [0.0, -1.0]], bc=[1.0, 0.5], cc=[0.3, -0.4], dc=-0.8)
     ref = nj.reference_model(m, ctl)
     # state [x1, x2, z, xc1, xc2]; plant x1'=x2, x2'=h0 z + a.x + b u; z'=F0 z + g0 x1
     # u = cc.xc + dc (yc - x1); xc' = Ac xc + bc (yc - x1)
@@ -134,8 +128,7 @@ def test_reference_model_general_matches_closed_loop_of_design_model():
             x2,
             0.7 * z - 1.0 * x1 - 2.0 * x2 + 1.5 * u,
             -0.5 * z + 1.0 * x1,
-            np.array([[-3.0, 0.2], [0.0, -1.0]]) @ xc
-            + np.array([1.0, 0.5]) * (yc - x1),
+            np.array([[-3.0, 0.2], [0.0, -1.0]]) @ xc + np.array([1.0, 0.5]) * (yc - x1),
         ]
         got = np.asarray(ref.vector_field(jnp.asarray(x), jnp.asarray(yc)))
         np.testing.assert_allclose(got, rhs, rtol=1e-13, atol=1e-13)
@@ -172,9 +165,7 @@ def test_modelling_errors_match_stated_formulas(paper_loop):
         )
         d1, d2 = paper_loop.modelling_errors(jnp.asarray(0.0), x, jnp.asarray(u))
         assert float(d1) == pytest.approx(delta1_formula(xp), rel=1e-13, abs=1e-14)
-        np.testing.assert_allclose(
-            np.asarray(d2), [delta2_formula(xp)], rtol=1e-13, atol=1e-14
-        )
+        np.testing.assert_allclose(np.asarray(d2), [delta2_formula(xp)], rtol=1e-13, atol=1e-14)
 
 
 def test_delta_from_design_model_methods():
@@ -187,9 +178,7 @@ def test_delta_from_design_model_methods():
         d1 = s.model.delta1(h, z0[:1], xv, u)
         d2 = s.model.delta2(s.plant.internal(z0, xv)[:1], z0[:1], xv[0])
         assert float(d1) == pytest.approx(0.1 * z1 - 0.5 * z2, abs=1e-14)
-        assert float(d2[0]) == pytest.approx(
-            0.1 * z1 * z2**2 - 0.1 * z1 - 0.3 * xi, abs=1e-14
-        )
+        assert float(d2[0]) == pytest.approx(0.1 * z1 * z2**2 - 0.1 * z1 - 0.3 * xi, abs=1e-14)
 
 
 # -- the reference model inside a simulation: closed-form step response -----------------

@@ -44,9 +44,7 @@ def test_paper_controller_realisation():
 def test_tf_to_ss_matches_scipy_round_trip(seed, n, nnum):
     rng = np.random.default_rng(100 * seed + 10 * n + nnum)
     den = rng.standard_normal(n + 1)
-    den[0] = rng.uniform(0.5, 2.0) * rng.choice(
-        [-1, 1]
-    )  # non-monic leading coefficient
+    den[0] = rng.uniform(0.5, 2.0) * rng.choice([-1, 1])  # non-monic leading coefficient
     num = rng.standard_normal(nnum)
     A, b, c, d = (np.asarray(m, float) for m in nj.transfer_function_to_ss(num, den))
     assert A.shape == (n, n) and b.shape == (n,) and c.shape == (n,)
@@ -61,9 +59,7 @@ def test_tf_to_ss_matches_scipy_round_trip(seed, n, nnum):
         if abs(np.polyval(den, s)) < 1e-6:
             continue
         G = c @ np.linalg.solve(s * np.eye(n) - A, b) + d
-        np.testing.assert_allclose(
-            G, np.polyval(num, s) / np.polyval(den, s), rtol=1e-9
-        )
+        np.testing.assert_allclose(G, np.polyval(num, s) / np.polyval(den, s), rtol=1e-9)
 
 
 def test_tf_to_ss_static_gain_and_improper():
@@ -103,9 +99,7 @@ def test_solve_sylvester_vs_scipy(n, m):
     rng = np.random.default_rng(7 * n + m)
     A, B, C = _stable(rng, n), _stable(rng, m), rng.standard_normal((n, m))
     X = np.asarray(nj.solve_sylvester(jnp.asarray(A), jnp.asarray(B), jnp.asarray(C)))
-    np.testing.assert_allclose(
-        X, scipy.linalg.solve_sylvester(A, B, C), rtol=1e-9, atol=1e-12
-    )
+    np.testing.assert_allclose(X, scipy.linalg.solve_sylvester(A, B, C), rtol=1e-9, atol=1e-12)
 
 
 # -- Riccati: LQR and Kalman -----------------------------------------------------------
@@ -116,9 +110,7 @@ def test_lqr_vs_scipy_care(n, m):
     rng = np.random.default_rng(11 * n + m)
     A, B = _stable(rng, n, margin=0.2), rng.standard_normal((n, m))
     Q, R = _spd(rng, n), _spd(rng, m)
-    K = np.asarray(
-        nj.lqr(jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R))
-    )
+    K = np.asarray(nj.lqr(jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)))
     X = scipy.linalg.solve_continuous_are(A, B, Q, R)
     np.testing.assert_allclose(K, np.linalg.solve(R, B.T @ X), rtol=1e-9, atol=1e-11)
     assert np.all(np.linalg.eigvals(A - B @ K).real < 0)
@@ -129,9 +121,7 @@ def test_kalman_gain_is_dual_of_care(n, p):
     rng = np.random.default_rng(13 * n + p)
     A, C = _stable(rng, n, margin=0.2), rng.standard_normal((p, n))
     W, V = _spd(rng, n), _spd(rng, p)
-    L = np.asarray(
-        nj.kalman_gain(jnp.asarray(A), jnp.asarray(C), jnp.asarray(W), jnp.asarray(V))
-    )
+    L = np.asarray(nj.kalman_gain(jnp.asarray(A), jnp.asarray(C), jnp.asarray(W), jnp.asarray(V)))
     Y = scipy.linalg.solve_continuous_are(A.T, C.T, W, V)  # filter Riccati equation
     np.testing.assert_allclose(L, Y @ C.T @ np.linalg.inv(V), rtol=1e-9, atol=1e-11)
     assert np.all(np.linalg.eigvals(A - L @ C).real < 0)
@@ -154,9 +144,7 @@ def test_observer_gain_scaled_poles(seed, n, p, speed):
 def test_observer_gain_on_paper_abar():
     from helpers import ABAR, CBAR
 
-    K = np.asarray(
-        nj.observer_gain_scaled_poles(jnp.asarray(ABAR), jnp.asarray(CBAR), 3.0)
-    )
+    K = np.asarray(nj.observer_gain_scaled_poles(jnp.asarray(ABAR), jnp.asarray(CBAR), 3.0))
     expected = 3.0 * np.array([-0.8 + 0.6j, -0.8 - 0.6j, -1.0])
     assert match_multisets(np.linalg.eigvals(ABAR - K @ CBAR), expected) < 1e-9
 

@@ -68,9 +68,7 @@ def test_output_matches_numpy(seed):
     c = _random_case(rng)
     net = nj.AdaptiveElement(hidden=10, bias=0.7, slope=1.3)
     u = net.output(jnp.asarray(c["M"]), jnp.asarray(c["N"]), jnp.asarray(c["eta"]))
-    assert float(u) == pytest.approx(
-        c["M"] @ np_sigma(c["N"], c["eta"], 0.7, 1.3), rel=1e-13
-    )
+    assert float(u) == pytest.approx(c["M"] @ np_sigma(c["N"], c["eta"], 0.7, 1.3), rel=1e-13)
 
 
 def test_sigma_prime_vs_jacfwd_and_fd():

@@ -60,10 +60,7 @@ def test_paper_observer_poles_three_times_faster():
         assert A.shape == ((6, 6) if comp else (3, 3))
         ev = np.linalg.eigvals(A)
         assert np.all(ev.real < 0)
-        assert (
-            match_multisets(np.linalg.eigvals(A - K @ C), 3.0 * ev)
-            < 1e-8 * np.abs(ev).max()
-        )
+        assert match_multisets(np.linalg.eigvals(A - K @ C), 3.0 * ev) < 1e-8 * np.abs(ev).max()
 
 
 # -- in the loop: plant = design model, so Delta1 = Delta2 = 0 ---------------------------
@@ -106,9 +103,7 @@ def test_known_input_observer_error_decays_as_matrix_exponential(matched_loop_ru
     Acl = np.asarray(o.A) - np.asarray(o.K) @ np.asarray(o.C)
     e = np.asarray(r.E) - np.asarray(r.E_hat)
     e0 = e[0]
-    np.testing.assert_allclose(
-        e0[:2], [-0.4, 0.3], atol=0
-    )  # E(0) = x_l(0) - [xi; z] = -x0
+    np.testing.assert_allclose(e0[:2], [-0.4, 0.3], atol=0)  # E(0) = x_l(0) - [xi; z] = -x0
     t = np.asarray(r.t)
     expected = np.array([scipy.linalg.expm(Acl * tk) @ e0 for tk in t])
     # rk4 at h = 0.01 on the fastest observer pole (about -29, h lambda = 0.29)

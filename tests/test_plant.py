@@ -47,9 +47,7 @@ def test_cdc2002_plant_coefficients_are_parameters():
     p = nj.CDC2002Plant(xi_xi=-1.0, z1_z1z2sq=0.0, z2_xi=0.5, xi_u=2.0)
     x, u = np.array([0.5, -1.0, 2.0]), 0.3
     expected = [-0.5 + 0.9 - 1.0 + 0.6, -0.9 + 0.85, -6.0 - 1.0 + 0.25]
-    np.testing.assert_allclose(
-        np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14
-    )
+    np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14)
 
 
 def test_zero_dynamics_are_non_minimum_phase():
@@ -64,9 +62,7 @@ def test_zero_dynamics_are_non_minimum_phase():
 def test_plant_jacobian_autodiff_vs_fd():
     p = nj.CDC2002Plant()
     x0, u0 = np.array([0.4, -0.7, 1.2]), 0.5
-    J_ad = np.asarray(
-        jax.jacfwd(lambda x: p.vector_field(x, jnp.asarray(u0)))(jnp.asarray(x0))
-    )
+    J_ad = np.asarray(jax.jacfwd(lambda x: p.vector_field(x, jnp.asarray(u0)))(jnp.asarray(x0)))
     J_fd = central_fd(lambda x: plant27(x, u0), x0, 1e-6).T
     np.testing.assert_allclose(J_ad, J_fd, rtol=1e-8, atol=1e-9)
 
@@ -100,6 +96,4 @@ def test_linear_normal_form_plant_relative_degree_2_with_extra_modes():
         -z + 0.5 * x1,
         -5.0 * w + 1.5 * x1,
     ]
-    np.testing.assert_allclose(
-        np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14
-    )
+    np.testing.assert_allclose(np.asarray(p.vector_field(jnp.asarray(x), u)), expected, atol=1e-14)

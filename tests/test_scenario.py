@@ -8,11 +8,19 @@ import equinox as eqx
 import numpy as np
 import pytest
 import scipy.signal
-from helpers import ABAR, CBAR, adaptive_scenario, simulate_scenario
+from helpers import (
+    ABAR,
+    BAD_CONTROLLERS,
+    BAD_DICTS,
+    BAD_K,
+    CBAR,
+    MALFORMED_TOML,
+    UNSTABLE_COMP,
+    adaptive_scenario,
+    simulate_scenario,
+)
 
 import nmp_jax as nj
-
-NAN, INF = float("nan"), float("inf")
 
 
 def _not_hurwitz(A) -> bool:
@@ -24,72 +32,7 @@ def _abar_first_order(Ac, bc, cc, dc):
     return np.array([[-2.0 - dc, -1.0, cc], [2.0, 1.0, 0.0], [-bc, 0.0, Ac]])
 
 
-NO_COMP = {"enabled": False}
-# an observer gain that destabilises Abar - K Cbar (checked below with numpy)
-BAD_K = [[-5.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
-
-# (id, data, expected key, a fragment of the message)
-BAD_DICTS = [
-    ("unknown-section", {"plnt": {"xi_xi": -2.0}}, "plnt", "unknown section"),
-    ("unknown-key", {"network": {"Fgain": 1.0}}, "network.Fgain", "unknown key"),
-    ("section-not-table", {"network": 3}, "network", "table"),
-    ("type-float", {"simulation": {"t1": "long"}}, "simulation.t1", "number"),
-    ("type-int", {"network": {"hidden": 2.5}}, "network.hidden", "integer"),
-    ("type-bool", {"network": {"enabled": 1}}, "network.enabled", "true or false"),
-    ("type-str", {"command": {"kind": 3}}, "command.kind", "string"),
-    ("type-matrix", {"network": {"N0": "abc"}}, "network.N0", "matrix"),
-    ("ragged-matrix", {"network": {"N0": [[1.0, 2.0], [3.0]]}}, "network.N0", "matrix"),
-    ("matrix-given-vector", {"network": {"N0": [1.0, 2.0]}}, "network.N0", "2-D"),
-    ("shape-K", {"observer": {"K": [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, "observer.K", "(6, 5)"),
-    ("shape-K-nocomp", {"observer": {"K": [[1.0]]}, "compensator": NO_COMP}, "observer.K", "(3, 2)"),
-    ("shape-Q", {"lyapunov": {"Q": np.eye(3).tolist()}}, "lyapunov.Q", "(6, 6)"),
-    ("shape-N0", {"network": {"N0": np.zeros((5, 10)).tolist()}}, "network.N0", "(6, 10)"),
-    ("shape-M0", {"network": {"M0": [0.0] * 10}}, "network.M0", "11"),
-    ("nan-float", {"network": {"F": NAN}}, "network.F", "finite"),
-    ("inf-float", {"simulation": {"t1": INF}}, "simulation.t1", "finite"),
-    ("-inf-plant", {"plant": {"xi_z1": -INF}}, "plant.xi_z1", "finite"),
-    ("nan-matrix", {"observer": {"K": [[NAN, 0.0], [0.0, 0.0], [0.0, 0.0]]}, "compensator": NO_COMP}, "observer.K", "finite"),
-    ("F-zero", {"network": {"F": 0.0}}, "network.F", "> 0"),
-    ("F-negative", {"network": {"F": -1.0}}, "network.F", "> 0"),
-    ("G-zero", {"network": {"G": 0.0}}, "network.G", "> 0"),
-    ("G-negative", {"network": {"G": -3.0}}, "network.G", "> 0"),
-    ("k-negative", {"network": {"k": -0.1}}, "network.k", ">= 0"),
-    ("delay-not-multiple", {"network": {"delay": 0.015}}, "network.delay", "multiple"),
-    ("delay-below-Ts", {"network": {"delay": 0.004}}, "network.delay", "multiple"),
-    ("delay-vs-sample-period", {"simulation": {"sample_period": 0.03}}, "network.delay", "multiple"),
-    ("window-below-order", {"network": {"window": 2}}, "network.window", "plant order"),
-    ("t1-zero", {"simulation": {"t1": 0.0}}, "simulation.t1", "> 0"),
-    ("t1-negative", {"simulation": {"t1": -1.0}}, "simulation.t1", "> 0"),
-    ("Q-negative", {"lyapunov": {"Q": (-np.eye(3)).tolist()}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
-    ("Q-indefinite", {"lyapunov": {"Q": [[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
-    ("Q-nonsymmetric", {"lyapunov": {"Q": [[1.0, 0.5, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}, "compensator": NO_COMP}, "lyapunov.Q", "positive definite"),
-    ("observer-K-unstable", {"observer": {"K": BAD_K}, "compensator": NO_COMP}, "observer.K", "Hurwitz"),
-    ("observer-speed-one", {"observer": {"speed": 1.0}}, "observer.speed", "!= 1"),
-]  # fmt: skip
-
-# controllers that do not stabilise the design model (Abar not Hurwitz, checked below)
-BAD_CONTROLLERS = [
-    (
-        "tf-wrong-sign",
-        {"controller": {"num": [1.0, 1.0], "den": [1.0, 2.6]}},
-        (-2.6, 1.0, -1.6, 1.0),
-    ),
-    (
-        "ss-wrong-dc",
-        {"controller": {"Ac": [[-2.6]], "bc": [1.0], "cc": [1.6], "dc": 1.0}},
-        (-2.6, 1.0, 1.6, 1.0),
-    ),
-    (
-        "ss-unstable-Ac",
-        {"controller": {"Ac": [[0.5]], "bc": [0.0], "cc": [0.0], "dc": -1.0}},
-        (0.5, 0.0, 0.0, -1.0),
-    ),
-]
-
-
-@pytest.mark.parametrize(
-    "name,data,key,fragment", BAD_DICTS, ids=[c[0] for c in BAD_DICTS]
-)
+@pytest.mark.parametrize("name,data,key,fragment", BAD_DICTS, ids=[c[0] for c in BAD_DICTS])
 def test_bad_dict_raises_naming_the_key(name, data, key, fragment):
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict(data)
@@ -103,13 +46,9 @@ def test_bad_observer_gain_is_really_bad():
     assert _not_hurwitz(ABAR - np.asarray(BAD_K) @ CBAR)
 
 
-@pytest.mark.parametrize(
-    "name,data,acbd", BAD_CONTROLLERS, ids=[c[0] for c in BAD_CONTROLLERS]
-)
+@pytest.mark.parametrize("name,data,acbd", BAD_CONTROLLERS, ids=[c[0] for c in BAD_CONTROLLERS])
 def test_destabilising_controller_raises(name, data, acbd):
-    assert _not_hurwitz(
-        _abar_first_order(*acbd)
-    )  # independent: the design is really bad
+    assert _not_hurwitz(_abar_first_order(*acbd))  # independent: the design is really bad
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict(data)
     assert info.value.key == "controller" and "Hurwitz" in str(info.value)
@@ -123,10 +62,6 @@ def test_paper_controller_passes():
     np.testing.assert_allclose(np.asarray(s.controller.cc), [1.6])
 
 
-# explicit compensator A = 1 (unstable), B = c = d = 0: L = diag(Abar, 1), not Hurwitz
-UNSTABLE_COMP = {"A": [[1.0]], "B": [[0.0, 0.0]], "c": [0.0], "d": [0.0, 0.0]}
-
-
 def test_unstable_compensator_with_stabilising_explicit_K_names_compensator():
     # K acts on the x_dc measurement only: A - K C = diag(Abar, 1 - 5) is Hurwitz
     K = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 5.0]]
@@ -135,9 +70,9 @@ def test_unstable_compensator_with_stabilising_explicit_K_names_compensator():
     assert _not_hurwitz(L) and not _not_hurwitz(L - np.asarray(K) @ C)
     with pytest.raises(nj.ScenarioError) as info:
         nj.scenario_from_dict({"compensator": UNSTABLE_COMP, "observer": {"K": K}})
-    assert info.value.key.startswith(
-        "compensator"
-    ) and "L of (26) is not Hurwitz" in str(info.value)
+    assert info.value.key.startswith("compensator") and "L of (26) is not Hurwitz" in str(
+        info.value
+    )
 
 
 def test_unstable_compensator_names_compensator():
@@ -152,16 +87,7 @@ def test_huge_init_seed_raises_scenario_error():
     assert info.value.key == "network.init_seed"
 
 
-@pytest.mark.parametrize(
-    "text",
-    [
-        "[network\nF = 1.0",
-        "[network]\nF = = 2.0",
-        'x = "unterminated',
-        "[network]\nF = 1.0\nF = 2.0",
-    ],
-    ids=["bad-header", "bad-value", "unterminated-string", "duplicate-key"],
-)
+@pytest.mark.parametrize("text", MALFORMED_TOML.values(), ids=MALFORMED_TOML.keys())
 def test_malformed_toml(text):
     with pytest.raises(nj.ScenarioError) as info:
         nj.loads_scenario(text, source="bad.toml")
@@ -193,11 +119,7 @@ def test_empty_dict_is_the_paper_default():
     s = nj.scenario_from_dict({})
     d = nj.Scenario()
     assert nj.scenario_to_dict(s) == nj.scenario_to_dict(d)
-    assert (
-        s.network.F == 10.0
-        and s.observer.variant == "known_input"
-        and s.simulation.t1 == 90.0
-    )
+    assert s.network.F == 10.0 and s.observer.variant == "known_input" and s.simulation.t1 == 90.0
 
 
 def test_example_file_loads():
@@ -241,9 +163,7 @@ def test_toml_round_trip_same_simulation(tmp_path):
         )
     # and the non-default numbers did matter
     r_default = simulate_scenario(
-        eqx.tree_at(
-            lambda s: (s.network.F, s.network.G, s.network.k), s, (10.0, 10.0, 0.1)
-        )
+        eqx.tree_at(lambda s: (s.network.F, s.network.G, s.network.k), s, (10.0, 10.0, 0.1))
     )
     assert np.max(np.abs(np.asarray(r.y) - np.asarray(r_default.y))) > 1e-2
 

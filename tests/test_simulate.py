@@ -50,9 +50,7 @@ def test_nominal_loop_matches_solve_ivp(case):
     r = simulate_scenario(s)
     assert r.status_name == "finished"
     t = np.asarray(r.t)
-    np.testing.assert_allclose(
-        t, TS * np.arange(round(NOMINAL_T1 / TS) + 1), atol=1e-12
-    )
+    np.testing.assert_allclose(t, TS * np.arange(round(NOMINAL_T1 / TS) + 1), atol=1e-12)
     ode = NominalLoopODE.from_loop(build_jit(s), sine_command())
     ref = ode.solve(X0, t, rtol=1e-10, atol=1e-12)
     for name in ("yc", "y", "y_ref", "u", "u_dc", "E", "E_hat"):
@@ -136,9 +134,7 @@ def convergence_reference():
     s = nominal_scenario(compensator=False, sample_period=CONV_TS)
     loop = build_jit(s)
     t = CONV_TS * np.arange(round(NOMINAL_T1 / CONV_TS) + 1)
-    ref = NominalLoopODE.from_loop(loop, sine_command()).solve(
-        X0, t, rtol=1e-13, atol=1e-15
-    )
+    ref = NominalLoopODE.from_loop(loop, sine_command()).solve(X0, t, rtol=1e-13, atol=1e-15)
     return loop, ref
 
 
@@ -168,9 +164,7 @@ def test_convergence_order(convergence_reference, solver, order):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "solver,order", [("midpoint", 2), ("ralston", 2), ("bosh3", 3)]
-)
+@pytest.mark.parametrize("solver,order", [("midpoint", 2), ("ralston", 2), ("bosh3", 3)])
 def test_convergence_order_more_solvers(convergence_reference, solver, order):
     loop, ref = convergence_reference
     errs, p = _observed_orders(loop, ref, solver, (1, 2, 4))
@@ -181,7 +175,9 @@ def test_implicit_solver_runs_nominal_loop_adaptively(convergence_reference):
     # diffrax's implicit solvers are made for adaptive steps: a step whose Newton solve
     # fails is retried smaller. On the paper's loop from a nonzero state that is needed.
     loop, ref = convergence_reference
-    cfg = nj.SimulationConfig(t1=NOMINAL_T1, solver="kvaerno3", adaptive=True, rtol=1e-8, atol=1e-10)
+    cfg = nj.SimulationConfig(
+        t1=NOMINAL_T1, solver="kvaerno3", adaptive=True, rtol=1e-8, atol=1e-10
+    )
     r = nj.simulate(loop, cfg)
     assert r.status_name == "finished"
     assert _error(r, ref) < 1e-6
@@ -226,9 +222,7 @@ def test_vmap_equals_loop_of_single_runs():
 def test_jit_equals_eager():
     s = adaptive_scenario(network={"M0": ADAPTIVE_M0})
     loop = build_jit(s)
-    jitted = nj.simulate(
-        loop, s.simulation
-    )  # t1 = 5, compiled (shared with other tests)
+    jitted = nj.simulate(loop, s.simulation)  # t1 = 5, compiled (shared with other tests)
     short = nj.SimulationConfig(t1=0.03)
     with jax.disable_jit():
         eager = nj.simulate(loop, short)
@@ -247,9 +241,7 @@ def test_jit_equals_eager():
 
 
 def _with_gains(s, p):
-    return eqx.tree_at(
-        lambda s: (s.network.F, s.network.G, s.network.k), s, (p[0], p[1], p[2])
-    )
+    return eqx.tree_at(lambda s: (s.network.F, s.network.G, s.network.k), s, (p[0], p[1], p[2]))
 
 
 def test_gradient_of_tracking_loss_matches_finite_differences():
@@ -327,9 +319,7 @@ def test_large_command_finite_time_escape_matches_solve_ivp():
         return np.max(np.abs(w)) - 1e6
 
     crossing.terminal = True
-    sol = ode.solve(X0, [0.0, NOMINAL_T1], events=crossing, rtol=1e-10, atol=1e-10)[
-        "sol"
-    ]
+    sol = ode.solve(X0, [0.0, NOMINAL_T1], events=crossing, rtol=1e-10, atol=1e-10)["sol"]
     (t_cross,) = sol.t_events[0]
     # the sampler checks at t_k: the first sample instant at or after the crossing
     assert t_cross <= t_div + 1e-9 and t_div - t_cross < 2 * TS + 1e-9, (t_cross, t_div)
@@ -373,7 +363,9 @@ def test_static_controller_runs():
         command=nj.Command(kind="step", amplitude=1.0),
     )
     s = dataclasses.replace(
-        s, simulation=nj.SimulationConfig(t1=120.0), network=dataclasses.replace(s.network, window=2)
+        s,
+        simulation=nj.SimulationConfig(t1=120.0),
+        network=dataclasses.replace(s.network, window=2),
     )
     r = nj.run(s, network_enabled=False)
     assert r.status_name == "finished"

@@ -206,7 +206,9 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     )  # fmt: skip
     with np.load(broken / "runs.npz") as b:
         _same_runs(whole.runs, dict(b))
-    assert json.loads((broken / "summary.json").read_text()) == json.loads(json.dumps(whole.summary))
+    assert json.loads((broken / "summary.json").read_text()) == json.loads(
+        json.dumps(whole.summary)
+    )
 
 
 def test_bad_sweep_inputs_name_the_key(tmp_path):
@@ -237,7 +239,9 @@ def test_nominal_loop_ignores_the_adaptive_elements_matrices():
     sc = short_scenario()
     loop = nj.build(sc)
     Q = np.diag(np.arange(1.0, 7.0))
-    sc = dataclasses.replace(sc, Q=Q, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K)))
+    sc = dataclasses.replace(
+        sc, Q=Q, observer=dataclasses.replace(sc.observer, K=np.asarray(loop.observer.K))
+    )
     nom = nj.nominal_scenario(sc)
     assert nom.Q is None and nom.observer.K is None and not nom.compensator.enabled
     r = sweep(sc, PERTS, n=2, key=3, chunk_size=12, progress=False)
@@ -248,12 +252,21 @@ def test_structural_variants_compile_one_loop_each():
     # hidden units 4 vs 6: two compiled variants, the same draws in each (paired by index)
     perts = [Perturbation("network.hidden", "structural", values=[4, 6]), PERTS[1]]
     r = sweep(short_scenario(), perts, n=3, key=1, chunk_size=3, progress=False)
-    assert r.summary["total_runs"] == 6 and r.summary["variants"] == [{"network.hidden": 4}, {"network.hidden": 6}]
+    assert r.summary["total_runs"] == 6 and r.summary["variants"] == [
+        {"network.hidden": 4},
+        {"network.hidden": 6},
+    ]
     v = r.runs["variant"]
     np.testing.assert_array_equal(r.runs["params"][v == 0], r.runs["params"][v == 1])
     # each variant equals a plain run of that structure
     for vi, hidden in enumerate((4, 6)):
         amp = float(r.runs["params"][v == vi][0, 0])
         sc = short_scenario()
-        sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, hidden=hidden), command=nj.Command(amplitude=amp))
-        np.testing.assert_allclose(float(nj.tracking_rms(nj.run(sc))), r.runs["nn_rms_error"][v == vi][0], rtol=1e-10)
+        sc = dataclasses.replace(
+            sc,
+            network=dataclasses.replace(sc.network, hidden=hidden),
+            command=nj.Command(amplitude=amp),
+        )
+        np.testing.assert_allclose(
+            float(nj.tracking_rms(nj.run(sc))), r.runs["nn_rms_error"][v == vi][0], rtol=1e-10
+        )

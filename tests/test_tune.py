@@ -130,8 +130,12 @@ def test_short_tuning_run_lowers_the_loss(tmp_path, all_params):
 def test_interrupted_tuning_resumes_without_loss(tmp_path, all_params):
     obj, _, _, _ = all_params
     whole = tune(obj, steps=3, optimizer=OPT, patience=None, out=tmp_path / "whole", progress=False)
-    tune(obj, steps=1, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False)  # "killed"
-    resumed = tune(obj, steps=3, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False)
+    tune(
+        obj, steps=1, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False
+    )  # "killed"
+    resumed = tune(
+        obj, steps=3, optimizer=OPT, patience=None, out=tmp_path / "part", progress=False
+    )
     assert resumed.history["loss"] == whole.history["loss"]
     for k in whole.theta:
         np.testing.assert_array_equal(resumed.theta[k], whole.theta[k])
@@ -141,7 +145,13 @@ def test_robust_batch_and_heldout_are_disjoint():
     perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
     sc, tun = resolve_tunables(scenario(3.0), ["F"])
     obj = Objective(
-        sc, tuple(tun), perturbations=tuple(perts), batch=4, robust="cvar", alpha=0.5, checkpoints=None
+        sc,
+        tuple(tun),
+        perturbations=tuple(perts),
+        batch=4,
+        robust="cvar",
+        alpha=0.5,
+        checkpoints=None,
     )
     theta = initial_theta(sc, tun)
     # the robust loss is the mean of the worst half of the four training draws
@@ -197,4 +207,3 @@ def test_tune_keeps_the_best_iterate(tmp_path, all_params):
     losses = res.history["loss"]
     assert res.best_step == int(np.argmin(losses))
     np.testing.assert_allclose(float(value(obj, res.best_theta)), min(losses), rtol=1e-12)
-
