@@ -403,6 +403,11 @@ def sweep(
         default_perturbations(scenario) if perturbations is None else perturbations
     )
     plan = make_plan(scenario, perturbations, n)
+    for name, v, lowest in (("chunk_size", chunk_size, 1), ("first_index", first_index, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lowest:
+            raise ScenarioError(name, f"must be an integer >= {lowest}, got {v!r}")
+    if traces is not None and (isinstance(traces, bool) or not int(traces) >= 1):
+        raise ScenarioError("traces", f"must be None or an integer >= 1, got {traces!r}")
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
     devices = list(jax.devices() if devices is None else devices)

@@ -279,6 +279,17 @@ class Objective(eqx.Module):
     key: int = eqx.field(default=0, static=True)
     checkpoints: int | None = eqx.field(default=64, static=True)
 
+    def __check_init__(self):
+        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 0:
+            raise ScenarioError("batch", f"must be an integer >= 0, got {self.batch!r}")
+        if self.robust not in ("mean", "cvar"):
+            raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
+        if not 0 < self.alpha <= 1:
+            raise ScenarioError("alpha", f"must lie in (0, 1], got {self.alpha!r}")
+        c = self.checkpoints
+        if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
+            raise ScenarioError("checkpoints", f"must be None or an integer >= 1, got {c!r}")
+
     def _config(self):
         sim = self.scenario.simulation
         K = sim.num_samples(self.scenario.sample_period)
@@ -411,6 +422,14 @@ def tune(
     -------
     TuneResult
     """
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ScenarioError("steps", f"must be an integer >= 1, got {steps!r}")
+    if patience is not None and (
+        isinstance(patience, bool) or not isinstance(patience, int) or patience < 1
+    ):
+        raise ScenarioError("patience", f"must be None or an integer >= 1, got {patience!r}")
+    if not min_delta >= 0:
+        raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
@@ -424,9 +443,11 @@ def tune(
             with np.load(state_file, allow_pickle=False) as f:
                 flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
                 start = int(f["step"])
+                # the history travels in the same atomic file as theta: a kill between
+                # two writes cannot leave them a step apart
+                history = json.loads(str(f["history"]))
             treedef = jax.tree_util.tree_structure((theta, opt_state))
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
-            history = json.loads((out / "history.json").read_text())
 
     def step(theta, opt_state):
         return _tune_step(objective, optimizer, theta, opt_state)
@@ -436,12 +457,16 @@ def tune(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, initial=start, desc="tune", unit="step")
-    best = min(history["loss"]) if history["loss"] else math.inf
-    best_step = int(np.argmin(history["loss"])) if history["loss"] else 0
+    # replay the early-stopping rule over a resumed history: the same state as unbroken
+    best, best_step, since_best = math.inf, 0, 0
+    for i, loss in enumerate(history["loss"]):
+        since_best = 0 if loss < best - min_delta else since_best + 1
+        if loss < best:
+            best, best_step = loss, i
+    stopped = patience is not None and since_best >= patience
     best_theta = None
-    since_best = 0
     t0 = time.perf_counter()
-    for i in range(start, steps):
+    for i in range(start, start if stopped else steps):
         new_theta, new_opt_state, loss, gnorm = step(theta, opt_state)
         loss = float(loss)
         theta_before = theta
@@ -457,6 +482,7 @@ def tune(
                 out / "state.tmp.npz",
                 step=i + 1,
                 n_leaves=len(leaves),
+                history=np.asarray(json.dumps(history)),
                 **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
             )
             (out / "state.tmp.npz").replace(out / "state.npz")

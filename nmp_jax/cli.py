@@ -211,6 +211,10 @@ def cmd_tune(args) -> int:
         value,
     )
 
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise nj.ScenarioError("lr", f"must be a finite number > 0, got {args.lr}")
+    if args.heldout < 0:
+        raise nj.ScenarioError("heldout", f"must be >= 0, got {args.heldout}")
     scenario = _load(args.config)
     names = [p.strip() for p in args.params.split(",") if p.strip()]
     tuned_in, tunables = resolve_tunables(scenario, names)

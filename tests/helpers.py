@@ -15,6 +15,7 @@ across test modules of the same worker process.
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable
 
 import equinox as eqx
@@ -458,3 +459,31 @@ MALFORMED_TOML = {
     "duplicate-key": "[network]\nF = 1.0\nF = 2.0",
     "binary": "\x00\x01\x02",
 }
+
+
+def toml_value(v) -> str:
+    """A Python value as a TOML value (floats keep TOML's ``nan`` / ``inf``)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v == INF else "-inf" if v == -INF else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(type(v))
+
+
+def to_toml(data: dict) -> str:
+    """A plain dict of sections as TOML text (scalars at the top, then the tables)."""
+    top = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    tables = [
+        f"[{k}]\n" + "".join(f"{kk} = {toml_value(vv)}\n" for kk, vv in v.items())
+        for k, v in data.items()
+        if isinstance(v, dict)
+    ]
+    return "\n".join(top + tables) + "\n"

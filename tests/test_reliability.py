@@ -1,0 +1,498 @@
+"""Hardening (the README's "Reliability" section): bad input at the command line, a
+fuzzed scenario parser, determinism, numerical traps (float32, a 1 h horizon, a stiff
+plant), a 10,000-run sweep with divergences, and a killed tuning run resumed.
+
+The figures the README quotes are the sizes of the tables and the example counts here;
+``test_readme_reliability_figures`` keeps the two in step.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import (
+    BAD_CONTROLLERS,
+    BAD_DICTS,
+    INF,
+    MALFORMED_TOML,
+    UNSTABLE_COMP,
+    to_toml,
+    toml_value,
+)
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import nmp_jax as nj
+from nmp_jax import cli
+from nmp_jax._scenario import SCHEMA
+from nmp_jax._sweep import Perturbation, default_perturbations, sweep
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = (importlib.resources.files("nmp_jax") / "examples" / "cdc2002.toml").read_text()
+
+# -- 1. bad input at the command line ------------------------------------------------------
+
+#: every bad scenario of the API table, plus the destabilising controllers and the
+#: unstable compensator (their badness is checked independently in test_scenario.py)
+CLI_BAD = (
+    [(name, data, key) for name, data, key, _ in BAD_DICTS]
+    + [(name, data, "controller") for name, data, _ in BAD_CONTROLLERS]
+    + [("compensator-L-unstable", {"compensator": UNSTABLE_COMP}, "compensator")]
+)
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, str]:
+    try:
+        rc = cli.main(argv)
+    except SystemExit as e:  # argparse's own errors: usage, then one line
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def _one_clean_line(err: str) -> str:
+    """The one error line; argparse's usage lines before it are allowed."""
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    if lines and lines[0].startswith("usage:"):
+        assert "error: " in lines[-1], err
+        return lines[-1]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("name,data,key", CLI_BAD, ids=[c[0] for c in CLI_BAD])
+def test_cli_rejects_bad_scenario_naming_the_key(name, data, key, tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(to_toml(data))
+    rc, err = _cli(["simulate", "--config", str(cfg), "--out", str(tmp_path / "r")], capsys)
+    assert rc == 2
+    assert _one_clean_line(err).startswith(f"nmp-jax: error: {key}:")
+    assert not (tmp_path / "r.npz").exists()
+
+
+@pytest.mark.parametrize("name", MALFORMED_TOML)
+def test_cli_rejects_malformed_toml_naming_the_file(name, tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(MALFORMED_TOML[name])
+    rc, err = _cli(["simulate", "--config", str(cfg), "--out", str(tmp_path / "r")], capsys)
+    assert rc == 2
+    line = _one_clean_line(err)
+    assert line.startswith(f"nmp-jax: error: {cfg}:") and "malformed TOML" in line
+
+
+SHORT = {"simulation": {"t1": 1.0}, "network": {"hidden": 4}}
+
+#: (id, argv after the command's name, what the one-line message names)
+CLI_BAD_ARGS = [
+    ("missing-config", ["simulate", "--config", "{tmp}/nope.toml", "--out", "{tmp}/r"], "nope.toml"),
+    ("unwritable-out", ["simulate", "--config", "{cfg}", "--out", "/proc/nmp/r"], "/proc/nmp"),
+    ("sweep-n-zero", ["sweep", "--config", "{cfg}", "--n", "0", "--out", "{tmp}/s"], "n:"),
+    ("sweep-chunk-zero", ["sweep", "--config", "{cfg}", "--n", "4", "--chunk-size", "0", "--out", "{tmp}/s"], "chunk_size"),
+    ("sweep-file-bad-key", ["sweep", "--config", "{cfg}", "--sweep", "{sweep}", "--n", "2", "--out", "{tmp}/s"], "perturbation[0].bogus"),
+    ("sweep-file-missing", ["sweep", "--config", "{cfg}", "--sweep", "{tmp}/none.toml", "--n", "2", "--out", "{tmp}/s"], "none.toml"),
+    ("tune-unknown-param", ["tune", "--config", "{cfg}", "--params", "F,nope", "--out", "{tmp}/t"], "nope"),
+    ("tune-steps-zero", ["tune", "--config", "{cfg}", "--params", "F", "--steps", "0", "--out", "{tmp}/t"], "steps"),
+    ("tune-lr-negative", ["tune", "--config", "{cfg}", "--params", "F", "--lr", "-0.1", "--out", "{tmp}/t"], "lr:"),
+    ("tune-batch-negative", ["tune", "--config", "{cfg}", "--params", "F", "--batch", "-2", "--out", "{tmp}/t"], "batch:"),
+    ("tune-alpha-zero", ["tune", "--config", "{cfg}", "--params", "F", "--robust", "cvar", "--alpha", "0", "--out", "{tmp}/t"], "alpha:"),
+    ("tune-patience-zero", ["tune", "--config", "{cfg}", "--params", "F", "--patience", "0", "--out", "{tmp}/t"], "patience:"),
+    ("tune-checkpoints-zero", ["tune", "--config", "{cfg}", "--params", "F", "--checkpoints", "0", "--out", "{tmp}/t"], "checkpoints"),
+    ("not-a-number", ["sweep", "--config", "{cfg}", "--n", "many", "--out", "{tmp}/s"], "--n"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("name,argv,names", CLI_BAD_ARGS, ids=[c[0] for c in CLI_BAD_ARGS])
+def test_cli_rejects_bad_arguments_in_one_line(name, argv, names, tmp_path, capsys):
+    cfg = tmp_path / "short.toml"
+    cfg.write_text(to_toml(SHORT))
+    bad_sweep = tmp_path / "sweep.toml"
+    bad_sweep.write_text("[[perturbation]]\npath = 'network.F'\nlow = 1\nhigh = 2\nbogus = 3\n")
+    argv = [a.format(tmp=tmp_path, cfg=cfg, sweep=bad_sweep) for a in argv]
+    rc, err = _cli(argv, capsys)
+    assert rc == 2
+    line = _one_clean_line(err)
+    assert line.startswith("nmp-jax") and "error: " in line and names in line, line
+
+
+def test_cli_subprocess_exit_status_and_no_traceback(tmp_path):
+    # the real console entry point: exit status 2, one line on stderr
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[network]\nF = -1.0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "nmp_jax.cli", "simulate", "--config", str(cfg), "--out", "x"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2
+    assert (
+        _one_clean_line(proc.stderr)
+        == "nmp-jax: error: network.F: adaptation gain must be > 0, got -1.0"
+    )
+
+
+# -- 2. the scenario parser, fuzzed ------------------------------------------------------
+
+FUZZ = settings(
+    max_examples=150,
+    deadline=None,
+    derandomize=True,  # the same cases on every CI run
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+FUZZ_EXAMPLES = {"random_text": 150, "random_tables": 300, "truncated": 150, "mutated": 300}
+
+VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-(10**12), 10**12),
+    st.booleans(),
+    st.text(max_size=8),
+    st.lists(st.floats(-10, 10), max_size=4),
+    st.lists(st.lists(st.floats(-10, 10), max_size=3), max_size=3),
+    st.sampled_from([0, 1, -1, 2, 3, 0.0, 1.0, -1.0, 1e-300, 1e300, 2**31, 0.01, 0.2, 0.5]),
+)
+
+
+def parses_cleanly(text: str) -> nj.Scenario | None:
+    """A valid scenario, or ``None`` after a clean :class:`ScenarioError` naming a key.
+    Anything else (another exception) fails the test."""
+    try:
+        scenario = nj.loads_scenario(text, source="fuzz.toml")
+    except nj.ScenarioError as e:
+        assert e.key and str(e).startswith(e.key + ": "), str(e)
+        assert "\n" not in str(e), "the command line prints one line"
+        return None
+    assert isinstance(scenario, nj.Scenario)
+    return scenario
+
+
+@settings(FUZZ, max_examples=FUZZ_EXAMPLES["random_text"])
+@given(st.text(max_size=300))
+def test_fuzz_random_text(text):
+    parses_cleanly(text)
+
+
+@st.composite
+def random_tables(draw):
+    """Sections and keys mostly from the schema (some unknown), random values."""
+    data = {}
+    for section in draw(st.lists(st.sampled_from([*SCHEMA, "bogus"]), max_size=4, unique=True)):
+        keys = [*SCHEMA.get(section, {}), "bogus"]
+        data[section] = {
+            k: draw(VALUES) for k in draw(st.lists(st.sampled_from(keys), max_size=3, unique=True))
+        }
+    return to_toml(data)
+
+
+@settings(FUZZ, max_examples=FUZZ_EXAMPLES["random_tables"])
+@given(random_tables())
+def test_fuzz_random_tables(text):
+    parses_cleanly(text)
+
+
+@settings(FUZZ, max_examples=FUZZ_EXAMPLES["truncated"])
+@given(st.integers(0, len(EXAMPLE)))
+def test_fuzz_truncated_example(n):
+    parses_cleanly(EXAMPLE[:n])
+
+
+@st.composite
+def mutated_example(draw):
+    lines = EXAMPLE.splitlines()
+    for _ in range(draw(st.integers(1, 4))):
+        i = draw(st.integers(0, len(lines) - 1))
+        op = draw(st.sampled_from(["delete", "duplicate", "value", "key", "swap", "insert"]))
+        if op == "delete":
+            del lines[i]
+        elif op == "duplicate":
+            lines.insert(i, lines[i])
+        elif op == "value" and "=" in lines[i]:
+            lines[i] = lines[i].split("=")[0] + "= " + toml_value(draw(VALUES))
+        elif op == "key" and lines[i]:
+            j = draw(st.integers(0, len(lines[i]) - 1))
+            lines[i] = lines[i][:j] + draw(st.characters()) + lines[i][j + 1 :]
+        elif op == "swap":
+            j = draw(st.integers(0, len(lines) - 1))
+            lines[i], lines[j] = lines[j], lines[i]
+        elif op == "insert":
+            lines.insert(i, draw(st.text(max_size=20)))
+        lines = lines or [""]
+    return "\n".join(lines)
+
+
+@settings(FUZZ, max_examples=FUZZ_EXAMPLES["mutated"])
+@given(mutated_example())
+def test_fuzz_mutated_example(text):
+    parses_cleanly(text)
+
+
+def test_fuzzer_reaches_both_outcomes():
+    # the mutations must leave some files valid and make others invalid, or the fuzz
+    # tests above would only ever see one branch
+    rng = np.random.default_rng(0)
+    lines = EXAMPLE.splitlines()
+    values = [ln for ln in range(len(lines)) if "=" in lines[ln] and not lines[ln].startswith("#")]
+    outcomes = set()
+    for i in rng.choice(values, 12, replace=False):
+        mutated = list(lines)
+        mutated[i] = mutated[i].split("=")[0] + "= -1.0"
+        outcomes.add(parses_cleanly("\n".join(mutated)) is None)
+    assert outcomes == {True, False}
+
+
+# -- 3. determinism ----------------------------------------------------------------------
+
+NOISY = {"simulation": {"t1": 10.0}, "disturbance": {"noise_std": 0.02, "noise_seed": 5}}
+FIELDS = nj.Result.ARRAYS + ("M_final", "N_final", "status", "t_diverged")
+
+
+def _arrays(r: nj.Result, i: int | None = None) -> dict[str, np.ndarray]:
+    return {k: np.asarray(getattr(r, k) if i is None else getattr(r, k)[i]) for k in FIELDS}
+
+
+def _bit_identical(a, b) -> bool:
+    return all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)
+
+
+def _with_seed(scenario, seed):
+    return eqx.tree_at(lambda s: s.disturbance.noise_seed, scenario, seed)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    sc = nj.scenario_from_dict(NOISY)
+    return sc, _arrays(nj.run(sc))
+
+
+def test_rerun_is_bit_identical(noisy):
+    sc, first = noisy
+    assert _bit_identical(_arrays(nj.run(sc)), first)
+    # the seed matters: another seed gives another run
+    other = _arrays(nj.run(_with_seed(sc, 6)))
+    assert np.max(np.abs(other["y"] - first["y"])) > 1e-3
+
+
+def test_jit_is_bit_identical(noisy):
+    sc, first = noisy
+    f = eqx.filter_jit(lambda s: nj.run(s))
+    a, b = _arrays(f(sc)), _arrays(f(sc))
+    assert _bit_identical(a, b) and _bit_identical(a, first)
+
+
+def test_vmap_is_bit_identical_on_rerun_and_matches_single_runs(noisy):
+    sc, first = noisy
+    batched = jax.vmap(lambda seed: nj.run(_with_seed(sc, seed)))
+    seeds = jnp.asarray([4, 5, 6], jnp.int32)
+    a, b = batched(seeds), batched(seeds)
+    assert _bit_identical(_arrays(a), _arrays(b))
+    # against the single run of seed 5: XLA vectorises a batch differently, which moves
+    # the last bits (measured 1.3e-14), not more
+    one = _arrays(a, 1)
+    assert one["status"] == first["status"]
+    for k in nj.Result.ARRAYS:
+        np.testing.assert_allclose(one[k], first[k], rtol=0, atol=1e-12, err_msg=k)
+
+
+# -- 4. numerical traps ------------------------------------------------------------------
+
+F32_SCRIPT = """
+import sys, numpy as np, jax
+import nmp_jax as nj
+assert not jax.config.jax_enable_x64
+r = nj.run(nj.Scenario())
+assert r.y.dtype == np.float32, r.y.dtype
+np.savez(sys.argv[1], y=np.asarray(r.y), u=np.asarray(r.u), rms=float(nj.tracking_rms(r)),
+         status=int(r.status))
+"""
+#: measured float32 - float64 differences over the 90 s example (README)
+F32_MAX_DY, F32_REL_RMS = 5e-3, 5e-3
+
+
+@pytest.fixture(scope="module")
+def paper_run():
+    return nj.run(nj.Scenario())
+
+
+def test_float32_accuracy_against_float64(tmp_path, paper_run):
+    out = tmp_path / "f32.npz"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    subprocess.run([sys.executable, "-c", F32_SCRIPT, str(out)], check=True, env=env, timeout=600)
+    with np.load(out) as f32:
+        assert int(f32["status"]) == 0
+        dy = np.max(np.abs(f32["y"] - np.asarray(paper_run.y)))
+        rms64 = float(nj.tracking_rms(paper_run))
+        rel = abs(float(f32["rms"]) - rms64) / rms64
+    assert 1e-7 < dy < F32_MAX_DY  # float32 really ran, and stays close
+    assert rel < F32_REL_RMS
+
+
+def _temp_bytes(scenario: nj.Scenario) -> int:
+    loop = nj.build(scenario)
+    dyn, static = eqx.partition(loop, eqx.is_array)
+    fn = jax.jit(lambda d: nj.simulate(eqx.combine(d, static), scenario.simulation))
+    return fn.lower(dyn).compile().memory_analysis().temp_size_in_bytes
+
+
+def test_one_hour_horizon_runs_in_memory_independent_of_the_horizon():
+    # save only the first and last samples: the compiled program's buffers are then the
+    # same for 90 s and for 1 h (the loop state is carried, never stored per step)
+    short, hour = (
+        nj.scenario_from_dict({"simulation": {"t1": t1, "save_every": int(round(t1 / 0.01))}})
+        for t1 in (90.0, 3600.0)
+    )
+    assert _temp_bytes(hour) == _temp_bytes(short)
+    r = nj.run(hour)
+    assert r.status_name == "finished" and r.y.shape == (2,)
+    assert np.isfinite(float(r.metrics.sum_e2)) and int(r.metrics.count) == 360_001
+
+
+STIFF = {"plant": {"z2_z2": -300.0}, "simulation": {"t1": 20.0}}
+
+
+@pytest.fixture(scope="module")
+def stiff_runs():
+    def run(**sim):
+        data = {**STIFF, "simulation": {**STIFF["simulation"], **sim}}
+        return nj.run(nj.scenario_from_dict(data))
+
+    return {
+        "rk4": run(),
+        "dopri5": run(solver="dopri5", adaptive=True, rtol=1e-8, atol=1e-10),
+        "kvaerno5": run(solver="kvaerno5", adaptive=True, rtol=1e-8, atol=1e-10),
+    }
+
+
+def test_stiff_plant_fixed_step_default_reports_instability(stiff_runs):
+    # RK4 is stable for |lambda h| < 2.785: lambda = -300, h = 0.01 gives 3
+    r = stiff_runs["rk4"]
+    assert r.status_name == "diverged" and 0 < float(r.t_diverged) < 5.0
+    alive = np.asarray(r.t) < float(r.t_diverged)
+    assert np.all(np.isfinite(np.asarray(r.y)[alive]))
+    assert np.all(np.isnan(np.asarray(r.y)[~alive]))  # no garbage after the divergence
+    m = r.metrics.to_numpy()
+    assert all(np.isfinite(v) for v in m.values())
+
+
+def test_stiff_plant_adaptive_explicit_and_implicit_agree(stiff_runs):
+    a, b = stiff_runs["dopri5"], stiff_runs["kvaerno5"]
+    assert a.status_name == b.status_name == "finished"
+    np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), rtol=0, atol=1e-6)
+
+
+def test_stiff_example_file_runs():
+    path = importlib.resources.files("nmp_jax") / "examples" / "stiff.toml"
+    sc = nj.load_scenario(path)
+    assert float(sc.plant.z2_z2) == -300.0 and sc.simulation.adaptive
+
+
+# -- 5. faults in a sweep, and resuming ----------------------------------------------------
+
+FAULT_RUNS = 10_000
+#: large commands and +/-20 % on every plant coefficient, 5 s: about a third diverge
+FAULT_SCENARIO = {"simulation": {"t1": 5.0}}
+FAULT_AMPLITUDE = (0.5, 6.0)
+
+
+@pytest.fixture(scope="module")
+def fault_sweep(tmp_path_factory):
+    sc = nj.scenario_from_dict(FAULT_SCENARIO)
+    perts = [p for p in default_perturbations(sc) if p.path != "command.amplitude"]
+    perts.append(Perturbation("command.amplitude", "uniform", *FAULT_AMPLITUDE))
+    out = tmp_path_factory.mktemp("fault_sweep")
+    return sweep(sc, perts, FAULT_RUNS, 0, chunk_size=1000, out=out, progress=False), out
+
+
+def test_fault_sweep_accounts_for_every_run(fault_sweep):
+    res, out = fault_sweep
+    runs = res.runs
+    np.testing.assert_array_equal(np.sort(runs["index"]), np.arange(FAULT_RUNS))
+    with np.load(out / "runs.npz") as f:  # and on disk
+        np.testing.assert_array_equal(np.sort(f["index"]), np.arange(FAULT_RUNS))
+    s = res.summary
+    for loop in ("nn", "nominal"):
+        status = runs[f"{loop}_status"]
+        counts = {
+            name: int(np.sum(status == v))
+            for v, name in enumerate(("bounded", "diverged", "solver_failure"))
+        }
+        assert sum(counts.values()) == FAULT_RUNS
+        assert {k: s[loop][k] for k in counts} == counts
+        assert 0.2 < counts["diverged"] / FAULT_RUNS < 0.5, counts
+        t_div = runs[f"{loop}_t_diverged"]
+        assert np.all((t_div[status == 1] > 0) & (t_div[status == 1] <= 5.0))
+        assert np.all(t_div[status == 0] == INF)
+        for k, v in runs.items():
+            if k.startswith(loop) and k != f"{loop}_t_diverged":
+                assert np.all(np.isfinite(v)), k
+    json.dumps(s, allow_nan=False)  # no NaN or inf anywhere in the summary
+    worst = s["nn_diverged_runs"]
+    assert worst and all("params" in d and d["t_diverged"] > 0 for d in worst)
+
+
+TUNE_CFG = {"simulation": {"t1": 4.0}, "network": {"hidden": 4}}
+
+
+def test_killed_tuning_resumes_to_identical_results(tmp_path):
+    cfg = tmp_path / "tune.toml"
+    cfg.write_text(to_toml(TUNE_CFG))
+    cmd = [sys.executable, "-m", "nmp_jax.cli", "tune", "--config", str(cfg), "--params",
+           "F,G,k", "--steps", "6", "--heldout", "0", "--no-progress"]  # fmt: skip
+    broken = tmp_path / "broken"
+    proc = subprocess.Popen(
+        cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    state = broken / "state.npz"
+    deadline = time.time() + 300
+    step = 0
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            with np.load(state) as f:
+                step = int(f["step"])
+        except (OSError, ValueError, KeyError):
+            step = 0
+        if step >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    with np.load(state) as f:
+        at_kill = int(f["step"])
+    assert 2 <= at_kill < 6, f"the kill should land mid-run (step {at_kill} of 6)"
+    assert not (broken / "tuned.toml").exists()
+    subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
+    whole = tmp_path / "whole"
+    subprocess.run(cmd + ["--out", str(whole)], check=True, timeout=600, capture_output=True)
+    hb = json.loads((broken / "history.json").read_text())
+    hw = json.loads((whole / "history.json").read_text())
+    assert hb["loss"] == hw["loss"] and hb["params"] == hw["params"]
+    assert (broken / "tuned.toml").read_text() == (whole / "tuned.toml").read_text()
+
+
+# -- the README's figures ----------------------------------------------------------------
+
+
+def test_readme_reliability_figures():
+    text = (ROOT / "README.md").read_text()
+    section = text.split("## Reliability", 1)[1].split("\n## ", 1)[0]
+    figures = {
+        "bad scenarios": len(CLI_BAD) + len(MALFORMED_TOML),
+        "bad arguments": len(CLI_BAD_ARGS),
+        "fuzzed files": sum(FUZZ_EXAMPLES.values()),
+        "sweep runs": FAULT_RUNS,
+    }
+    for name, n in figures.items():
+        m = re.search(rf"\*\*([\d,]+)\*\* {name}", section)
+        assert m, f"README's Reliability section lacks '**N** {name}'"
+        assert int(m.group(1).replace(",", "")) == n, name
