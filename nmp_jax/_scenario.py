@@ -168,7 +168,14 @@ class Scenario(eqx.Module):
     @property
     def delay_steps(self) -> int:
         """``d / Ts``; raises if ``d`` is not a whole multiple of ``Ts``."""
-        D = round(self.network.delay / self.sample_period)
+        ratio = self.network.delay / self.sample_period
+        if not ratio <= MAX_BUFFER:  # also inf, from a tiny sample period
+            raise ScenarioError(
+                "network.delay",
+                f"delay d={self.network.delay} is {ratio:.3g} sample periods, more than "
+                f"{MAX_BUFFER}",
+            )
+        D = round(ratio)
         if D < 1 or abs(D * self.sample_period - self.network.delay) > 1e-9 * max(
             1.0, self.network.delay
         ):

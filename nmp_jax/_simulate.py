@@ -126,16 +126,17 @@ class SimulationConfig(eqx.Module):
 
     def num_samples(self, sample_period: float) -> int:
         """``K = t1 / Ts``, checked to be a whole number."""
-        K = round(self.t1 / sample_period)
+        ratio = self.t1 / sample_period
+        if not ratio <= MAX_SAMPLES:  # also inf (a tiny sample period) and NaN
+            raise ValueError(
+                f"`t1`={self.t1} is {ratio:.3g} sample periods, more than {MAX_SAMPLES} "
+                "(sample indices are 32-bit)."
+            )
+        K = round(ratio)
         if K < 1 or abs(K * sample_period - self.t1) > 1e-9 * max(1.0, self.t1):
             raise ValueError(
                 f"`t1`={self.t1} is not a whole number of sample periods "
                 f"(`sample_period`={sample_period})."
-            )
-        if K > MAX_SAMPLES:
-            raise ValueError(
-                f"`t1`={self.t1} is {float(K):.3g} sample periods, more than {MAX_SAMPLES} "
-                "(sample indices are 32-bit)."
             )
         if K % self.save_every:
             raise ValueError(
@@ -360,15 +361,16 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     else:
         scan = functools.partial(eqxi.scan, kind="checkpointed", checkpoints=config.checkpoints)
 
+    def unrecorded(ck, _):
+        c, k = ck
+        return (sample_step(c, k, record=False)[0], k + 1), None
+
     def save_block(carry, j):
-        # record at the block's first sample, then S - 1 samples without recording
+        # record at the block's first sample, then S - 1 samples without recording; the
+        # sample index is carried, not scanned over, so no array grows with S
         carry, rec = sample_step(carry, j * S, record=True)
         if S > 1:
-            carry, _ = scan(
-                lambda c, k: (sample_step(c, k, record=False)[0], None),
-                carry,
-                j * S + jnp.arange(1, S),
-            )
+            (carry, _), _ = scan(unrecorded, (carry, j * S + 1), None, length=S - 1)
         return carry, rec
 
     carry0 = (

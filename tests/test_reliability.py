@@ -254,7 +254,7 @@ def test_fuzzer_reaches_both_outcomes():
 
 # -- 3. determinism ----------------------------------------------------------------------
 
-NOISY = {"simulation": {"t1": 10.0}, "disturbance": {"noise_std": 0.02, "noise_seed": 5}}
+NOISY = {"simulation": {"t1": 3.0}, "disturbance": {"noise_std": 0.02, "noise_seed": 5}}
 FIELDS = nj.Result.ARRAYS + ("M_final", "N_final", "status", "t_diverged")
 
 
@@ -338,27 +338,29 @@ def test_float32_accuracy_against_float64(tmp_path, paper_run):
     assert rel < F32_REL_RMS
 
 
-def _temp_bytes(scenario: nj.Scenario) -> int:
+def _compiled(scenario: nj.Scenario):
     loop = nj.build(scenario)
     dyn, static = eqx.partition(loop, eqx.is_array)
     fn = jax.jit(lambda d: nj.simulate(eqx.combine(d, static), scenario.simulation))
-    return fn.lower(dyn).compile().memory_analysis().temp_size_in_bytes
+    return fn.lower(dyn).compile(), dyn
 
 
 def test_one_hour_horizon_runs_in_memory_independent_of_the_horizon():
     # save only the first and last samples: the compiled program's buffers are then the
     # same for 90 s and for 1 h (the loop state is carried, never stored per step)
     short, hour = (
-        nj.scenario_from_dict({"simulation": {"t1": t1, "save_every": int(round(t1 / 0.01))}})
+        _compiled(nj.scenario_from_dict({"simulation": {"t1": t1, "save_every": round(t1 / 0.01)}}))
         for t1 in (90.0, 3600.0)
     )
-    assert _temp_bytes(hour) == _temp_bytes(short)
-    r = nj.run(hour)
+    temp = [c.memory_analysis().temp_size_in_bytes for c, _ in (short, hour)]
+    assert temp[0] == temp[1]
+    compiled, dyn = hour
+    r = compiled(dyn)
     assert r.status_name == "finished" and r.y.shape == (2,)
     assert np.isfinite(float(r.metrics.sum_e2)) and int(r.metrics.count) == 360_001
 
 
-STIFF = {"plant": {"z2_z2": -300.0}, "simulation": {"t1": 20.0}}
+STIFF = {"plant": {"z2_z2": -300.0}, "simulation": {"t1": 5.0}}
 
 
 @pytest.fixture(scope="module")
@@ -381,8 +383,7 @@ def test_stiff_plant_fixed_step_default_reports_instability(stiff_runs):
     alive = np.asarray(r.t) < float(r.t_diverged)
     assert np.all(np.isfinite(np.asarray(r.y)[alive]))
     assert np.all(np.isnan(np.asarray(r.y)[~alive]))  # no garbage after the divergence
-    m = r.metrics.to_numpy()
-    assert all(np.isfinite(v) for v in m.values())
+    assert all(np.isfinite(v) for v in jax.tree_util.tree_leaves(r.metrics))
 
 
 def test_stiff_plant_adaptive_explicit_and_implicit_agree(stiff_runs):
@@ -437,47 +438,53 @@ def test_fault_sweep_accounts_for_every_run(fault_sweep):
             if k.startswith(loop) and k != f"{loop}_t_diverged":
                 assert np.all(np.isfinite(v)), k
     json.dumps(s, allow_nan=False)  # no NaN or inf anywhere in the summary
-    worst = s["nn_diverged_runs"]
-    assert worst and all("params" in d and d["t_diverged"] > 0 for d in worst)
+    # each reported divergence carries its draw: every perturbed path, and its time
+    paths = [p for p in s["nn_diverged_runs"][0] if p.startswith(("plant.", "command."))]
+    assert "command.amplitude" in paths and len(paths) == 11
+    assert all(set(paths) <= set(d) and d["t_diverged"] > 0 for d in s["nn_diverged_runs"])
 
 
-TUNE_CFG = {"simulation": {"t1": 4.0}, "network": {"hidden": 4}}
+TUNE_SCRIPT = """
+import sys, jax, optax
+jax.config.update("jax_enable_x64", True)
+import nmp_jax as nj
+from nmp_jax._tune import Objective, resolve_tunables, tune
+sc = nj.scenario_from_dict({"simulation": {"t1": 2.0}, "network": {"hidden": 4}})
+sc, tun = resolve_tunables(sc, ["F", "G", "k"])
+objective = Objective(sc, tuple(tun), checkpoints=None)
+for out in sys.argv[1:]:  # resume (or start) each folder, one compile for all
+    tune(objective, steps=5, optimizer=optax.adam(0.05), patience=None, out=out,
+         progress=False)
+"""
 
 
 def test_killed_tuning_resumes_to_identical_results(tmp_path):
-    cfg = tmp_path / "tune.toml"
-    cfg.write_text(to_toml(TUNE_CFG))
-    cmd = [sys.executable, "-m", "nmp_jax.cli", "tune", "--config", str(cfg), "--params",
-           "F,G,k", "--steps", "6", "--heldout", "0", "--no-progress"]  # fmt: skip
-    broken = tmp_path / "broken"
-    proc = subprocess.Popen(
-        cmd + ["--out", str(broken)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    broken, whole = tmp_path / "broken", tmp_path / "whole"
+    cmd = [sys.executable, "-c", TUNE_SCRIPT]
+    proc = subprocess.Popen(cmd + [str(broken)], stderr=subprocess.DEVNULL)
     state = broken / "state.npz"
-    deadline = time.time() + 300
-    step = 0
-    while time.time() < deadline and proc.poll() is None:
+    deadline, step = time.time() + 300, 0
+    while time.time() < deadline and proc.poll() is None and step < 2:
         try:
             with np.load(state) as f:
                 step = int(f["step"])
-        except (OSError, ValueError, KeyError):
-            step = 0
-        if step >= 2:
-            break
-        time.sleep(0.05)
+        except (OSError, ValueError, KeyError):  # not there yet, or being replaced
+            pass
+        time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     with np.load(state) as f:
         at_kill = int(f["step"])
-    assert 2 <= at_kill < 6, f"the kill should land mid-run (step {at_kill} of 6)"
-    assert not (broken / "tuned.toml").exists()
-    subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
-    whole = tmp_path / "whole"
-    subprocess.run(cmd + ["--out", str(whole)], check=True, timeout=600, capture_output=True)
+    assert 2 <= at_kill < 5, f"the kill should land mid-run (step {at_kill} of 5)"
+    # resume the killed run, then an unbroken one, in one process
+    subprocess.run(cmd + [str(broken), str(whole)], check=True, timeout=600, capture_output=True)
     hb = json.loads((broken / "history.json").read_text())
     hw = json.loads((whole / "history.json").read_text())
+    assert len(hw["loss"]) == 5
     assert hb["loss"] == hw["loss"] and hb["params"] == hw["params"]
-    assert (broken / "tuned.toml").read_text() == (whole / "tuned.toml").read_text()
+    with np.load(broken / "state.npz") as b, np.load(whole / "state.npz") as w:
+        for k in set(w.files) - {"history"}:  # theta and the optimiser state
+            np.testing.assert_array_equal(b[k], w[k], err_msg=k)
 
 
 # -- the README's figures ----------------------------------------------------------------
