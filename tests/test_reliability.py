@@ -34,6 +34,7 @@ from helpers import (
 )
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_properties import EXAMPLES as PROPERTY_EXAMPLES
 
 import nmp_jax as nj
 from nmp_jax import cli
@@ -389,7 +390,7 @@ def test_stiff_plant_fixed_step_default_reports_instability(stiff_runs):
 def test_stiff_plant_adaptive_explicit_and_implicit_agree(stiff_runs):
     a, b = stiff_runs["dopri5"], stiff_runs["kvaerno5"]
     assert a.status_name == b.status_name == "finished"
-    np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), rtol=0, atol=1e-8)
 
 
 def test_stiff_example_file_runs():
@@ -497,6 +498,7 @@ def test_readme_reliability_figures():
         "bad scenarios": len(CLI_BAD) + len(MALFORMED_TOML),
         "bad arguments": len(CLI_BAD_ARGS),
         "fuzzed files": sum(FUZZ_EXAMPLES.values()),
+        "property-test cases": sum(PROPERTY_EXAMPLES.values()),
         "sweep runs": FAULT_RUNS,
     }
     for name, n in figures.items():
