@@ -53,9 +53,9 @@ def cmd_simulate(args) -> int:
     import nmp_jax as nj
 
     scenario = _load(args.config)
-    result = nj.run(scenario, network_enabled=False if args.no_network else None)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)  # fail before the run, not after it
+    result = nj.run(scenario, network_enabled=False if args.no_network else None)
     np.savez(out, **result.to_numpy())
     print(_describe("run", result))
     print(f"wrote {out}")

@@ -393,6 +393,16 @@ def test_stiff_plant_adaptive_explicit_and_implicit_agree(stiff_runs):
     np.testing.assert_allclose(np.asarray(a.y), np.asarray(b.y), rtol=0, atol=1e-8)
 
 
+def test_cli_reports_a_diverged_run_as_diverged(stiff_runs, tmp_path, capsys):
+    cfg, out = tmp_path / "stiff.toml", tmp_path / "run.npz"
+    cfg.write_text(to_toml(STIFF))
+    assert cli.main(["simulate", "--config", str(cfg), "--out", str(out)]) == 0
+    expected = float(stiff_runs["rk4"].t_diverged)
+    assert f"run: diverged at t = {expected:.3f} s" in capsys.readouterr().out
+    with np.load(out) as f:
+        assert str(f["status"]) == "diverged" and float(f["t_diverged"]) == expected
+
+
 def test_stiff_example_file_runs():
     path = importlib.resources.files("nmp_jax") / "examples" / "stiff.toml"
     sc = nj.load_scenario(path)
