@@ -149,6 +149,13 @@ def main(argv: list[str] | None = None) -> int:
             p = {"t1": s.sweep_t1, "chunk": s.sweep_chunk, "chunks": s.sweep_chunks}
             res["sweep"].append(run_worker("sweep", p, x64=True, env=env))
         _save(out, "sweep", res["sweep"])
+        # runs/s and peak memory against n, one fresh process per n (1 device)
+        res["sweep_n"] = []
+        for chunks in s.sweep_n_chunks:
+            _log(f"sweep of {chunks * s.sweep_chunk} paired runs (subprocess)")
+            p = {"t1": s.sweep_t1, "chunk": s.sweep_chunk, "chunks": chunks}
+            res["sweep_n"].append(run_worker("sweep", p, x64=True))
+        _save(out, "sweep_n", res["sweep_n"])
 
     if "profile" in only and s.profile_batches:
         from .profile import profile_paths
@@ -186,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
 
 _SAVED = (
     "agreement", "latency", "flops", "throughput_float64", "throughput_float32", "gradient",
-    "sweep", "profile",
+    "sweep", "sweep_n", "profile",
 )  # fmt: skip
 
 

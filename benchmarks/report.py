@@ -173,11 +173,11 @@ def markdown(res: dict[str, Any]) -> str:
     )
     L.append("")
 
-    # agreement
+    # agreement (absent when only other sections were run, without --merge)
     L.append("## Agreement with nmp_jax (checked before timing)")
     L.append("")
     rows = []
-    for name, a in res["agreement"].items():
+    for name, a in res.get("agreement", {}).items():
         rows.append(
             [
                 name,
@@ -188,7 +188,7 @@ def markdown(res: dict[str, Any]) -> str:
             ]
         )
     L += _table(["baseline", "against", "max abs diff", "tolerance", "agrees"], rows)
-    ivp = res["agreement"].get("solve_ivp", {}).get("vs_nmp_jax_rk4_Ts")
+    ivp = res.get("agreement", {}).get("solve_ivp", {}).get("vs_nmp_jax_rk4_Ts")
     if ivp:
         L.append("")
         L.append(
@@ -203,66 +203,68 @@ def markdown(res: dict[str, Any]) -> str:
     L.append("")
 
     # latency
-    lat = res["latency"]
-    L.append(
-        f"## Single run: the 90 s example, Ts = 0.01 ({lat['sample_intervals']:,} sample intervals, float64)"
-    )
-    L.append("")
-    L.append(lat["note"] + ".")
-    L.append("")
-    ours = lat["nmp_jax"]["median_s"]
-    rows = []
-    order = [
-        "nmp_jax",
-        "nmp_jax_run_with_build",
-        "nmp_jax_full_trace",
-        "lax_scan",
-        "numpy_rk4",
-        "solve_ivp",
-        "nmp_jax_nominal",
-        "python_control",
-    ]
-    for name in order:
-        if name not in lat:
-            continue
-        e = lat[name]
-        if "skipped" in e:
-            rows.append([name, "-", "skipped: " + e["skipped"], "-", "-", "-"])
-            continue
-        t90 = e.get("median_s_90s_extrapolated", e["median_s"])
-        if name == "python_control":
-            base = lat["nmp_jax_nominal"]["median_s_90s_extrapolated"]
-        elif name == "lax_scan" and "nmp_jax_interleaved_with_lax_scan" in lat:
-            base = lat["nmp_jax_interleaved_with_lax_scan"]["median_s"]
-        else:
-            base = ours
-        note = (
-            f" (timed over {e['timed_t1']:g} s, scaled to 90 s)"
-            if "timed_t1" in e and e["timed_t1"] != 90
-            else ""
+    lat = res.get("latency")
+    if lat:
+        L.append(
+            f"## Single run: the 90 s example, Ts = 0.01 ({lat['sample_intervals']:,} sample intervals, float64)"
         )
-        rows.append(
-            [
-                name + note,
-                _fmt(e.get("compile_s")),
-                _ms(t90),
-                _fmt(e["steps_per_s"]),
-                _fmt(t90 / base),
-                _ms(e.get("min_s_90s_extrapolated", e.get("min_s"))),
-            ]
+        L.append("")
+        L.append(lat["note"] + ".")
+        L.append("")
+        ours = lat["nmp_jax"]["median_s"]
+        rows = []
+        order = [
+            "nmp_jax",
+            "nmp_jax_run_with_build",
+            "nmp_jax_full_trace",
+            "lax_scan",
+            "numpy_rk4",
+            "solve_ivp",
+            "nmp_jax_nominal",
+            "python_control",
+        ]
+        for name in order:
+            if name not in lat:
+                continue
+            e = lat[name]
+            if "skipped" in e:
+                rows.append([name, "-", "skipped: " + e["skipped"], "-", "-", "-"])
+                continue
+            t90 = e.get("median_s_90s_extrapolated", e["median_s"])
+            if name == "python_control":
+                base = lat["nmp_jax_nominal"]["median_s_90s_extrapolated"]
+            elif name == "lax_scan" and "nmp_jax_interleaved_with_lax_scan" in lat:
+                base = lat["nmp_jax_interleaved_with_lax_scan"]["median_s"]
+            else:
+                base = ours
+            note = (
+                f" (timed over {e['timed_t1']:g} s, scaled to 90 s)"
+                if "timed_t1" in e and e["timed_t1"] != 90
+                else ""
+            )
+            rows.append(
+                [
+                    name + note,
+                    _fmt(e.get("compile_s")),
+                    _ms(t90),
+                    _fmt(e["steps_per_s"]),
+                    _fmt(t90 / base),
+                    _ms(e.get("min_s_90s_extrapolated", e.get("min_s"))),
+                ]
+            )
+        L += _table(
+            ["path", "compile (s)", "warm median (ms)", "steps/s", "time / nmp_jax's", "min (ms)"],
+            rows,
         )
-    L += _table(
-        ["path", "compile (s)", "warm median (ms)", "steps/s", "time / nmp_jax's", "min (ms)"], rows
-    )
-    L.append("")
-    L.append(
-        "`python_control` is compared with `nmp_jax_nominal` (the same nominal loop), the others with `nmp_jax`."
-    )
-    L.append("")
+        L.append("")
+        L.append(
+            "`python_control` is compared with `nmp_jax_nominal` (the same nominal loop), the others with `nmp_jax`."
+        )
+        L.append("")
 
     # throughput
     t64, t32 = res.get("throughput_float64"), res.get("throughput_float32")
-    numpy_rate = lat.get("numpy_rk4", {}).get("steps_per_s")
+    numpy_rate = (lat or {}).get("numpy_rk4", {}).get("steps_per_s")
     L.append("## Batch throughput (simulated steps/s = sample intervals x runs)")
     L.append("")
     L.append(
@@ -407,6 +409,27 @@ def markdown(res: dict[str, Any]) -> str:
         L.append("")
         L.append(
             "Steady state from the chunk files' write times (the first chunk carries the compile). Each `sweep()` call compiles anew."
+        )
+        L.append("")
+    swn = res.get("sweep_n")
+    if swn:
+        L.append(
+            "### Sweep throughput and peak memory against n (1 host device, a fresh process each)"
+        )
+        L.append("")
+        rows = [
+            [r["paired_runs"], f"{r['t1']:g}", r["chunk"], _fmt(r["paired_runs_per_s"]),
+             _fmt(r["paired_runs_per_s_incl_compile"]), _fmt(r["wall_s"]), _fmt(r["peak_rss_mib"])]
+            for r in swn
+        ]  # fmt: skip
+        L += _table(
+            ["paired runs n", "t1 (s)", "chunk", "paired runs/s (steady)",
+             "paired runs/s incl. compile", "wall (s)", "peak RSS (MiB)"],
+            rows,
+        )  # fmt: skip
+        L.append("")
+        L.append(
+            "Steady rate: from the chunk files' write times, excluding the first chunk (which carries the compile). Peak RSS: the process's VmHWM, traces and per-run metrics of all n included."
         )
         L.append("")
 

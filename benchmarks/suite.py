@@ -56,6 +56,7 @@ class Settings:
     sweep_t1: float
     sweep_chunk: int
     sweep_chunks: int
+    sweep_n_chunks: tuple[int, ...]  # runs/s against n: n = sweep_chunk x each (1 device)
     run_with_build: bool  # also time nmp_jax.run (build included) and a full trace
     nmp_xla_flops: bool  # XLA's cost analysis of nmp_jax's step (two more compiles)
     profile_batches: tuple[int, ...]  # kernel profiles at these batch sizes
@@ -69,7 +70,7 @@ class Settings:
                 ivp_t1=0.5, batches=(1024,), batches_f32=(1024,), throughput_steps=100_000, throughput_repeats=3,
                 batch_last=False, grad_t1=5.0, grad_cases=((0, None),), mem_horizons=(),
                 mem_checkpoints=(), sweep_t1=1.0, sweep_chunk=256, sweep_chunks=3,
-                run_with_build=False, nmp_xla_flops=False, profile_batches=(),
+                sweep_n_chunks=(2, 6), run_with_build=False, nmp_xla_flops=False, profile_batches=(),
             )  # fmt: skip
         return cls(
             quick=False, repeats=7, ivp_agree_t1=12.0, control_t1=90.0, control_time_t1=20.0,
@@ -78,7 +79,7 @@ class Settings:
             batches_f32=tuple(4**i for i in range(8)), throughput_steps=1_000_000, throughput_repeats=3,
             batch_last=True, grad_t1=90.0, grad_cases=((0, 64), (64, 64), (0, None), (64, None)),
             mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(64, None), sweep_t1=90.0,
-            sweep_chunk=256, sweep_chunks=4, run_with_build=True, nmp_xla_flops=True,
+            sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 16), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024),
         )  # fmt: skip
 
@@ -569,6 +570,8 @@ def sweep_rate(params: dict[str, Any]) -> dict[str, Any]:
         "steps_per_s": runs_timed * 2 * K / steady,
         "paired_runs_per_s_at_90s": runs_timed / steady * params["t1"] / T1_EXAMPLE,
         "first_chunk_s_incl_compile": wall - steady,
+        "paired_runs_per_s_incl_compile": n / wall,
+        "peak_rss_mib": peak_rss_mib(),
         "bounded_nn": res.summary["nn"]["bounded"],
     }  # fmt: skip
 
