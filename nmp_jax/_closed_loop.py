@@ -62,6 +62,21 @@ class Signals(NamedTuple):
     E: Array  # (18) (or E_a of (26)): the true error, for reporting only
 
 
+class LinearPart(NamedTuple):
+    """What :meth:`ClosedLoop.linear_part` gives: signals and rates of the linear parts."""
+
+    y_ref: Array
+    u_ec: Array
+    u_dc: Array
+    u: Array
+    z: Array
+    z_obs: Array
+    controller_dot: Array
+    reference_dot: Array
+    E_hat_dot: Array
+    compensator_dot: Array
+
+
 class ClosedLoop(eqx.Module):
     """The adaptive output-feedback loop of Fig. 1, assembled from its parts.
 
@@ -137,60 +152,88 @@ class ClosedLoop(eqx.Module):
         return buffer, Held(eta, y_noise)
 
     # -- the continuous part -----------------------------------------------------
-    def signals(self, t: Array, x: LoopState, held: Held) -> Signals:
-        """All signals at time ``t`` for state ``x`` and the sampler's ``held`` values."""
+    def linear_part(
+        self,
+        xc: Array,
+        x_l: Array,
+        E_hat: Array,
+        x_dc: Array,
+        y_meas: Array,
+        yc: Array,
+        u_nn: Array,
+    ) -> LinearPart:
+        """The loop's linear parts (3), (6), (21), (24): outputs and rates from the
+        controller, reference, observer and compensator states and the scalars
+        ``y_meas``, ``yc``, ``u_nn``. Linear in all of them (``simulate`` lowers it to one
+        matrix)."""
+        e = yc - y_meas
+        y_ref = self.reference.output(x_l)
+        u_ec = self.controller.output(xc, e)
+        nc = self.controller.order
+        # (20): z = [y_l - y; x_cl - xc]; nc may be 0
+        z = jnp.concatenate([jnp.reshape(y_ref - y_meas, (1,)), x_l[x_l.shape[0] - nc :] - xc])
+        if self.compensator is None:
+            u_dc = jnp.zeros_like(y_meas)
+            z_obs = z
+            dc_dot = x_dc
+        else:
+            u_dc = self.compensator.output(x_dc, z)
+            z_obs = jnp.concatenate([z, x_dc])
+            dc_dot = self.compensator.vector_field(x_dc, z)
+        # (12) and (23): u_dc enters in the same channel as u_NN (see _compensator.py)
+        u = u_ec - u_nn - u_dc
+        return LinearPart(
+            y_ref=y_ref,
+            u_ec=u_ec,
+            u_dc=u_dc,
+            u=u,
+            z=z,
+            z_obs=z_obs,
+            controller_dot=self.controller.vector_field(xc, e),
+            reference_dot=self.reference.vector_field(x_l, yc),
+            E_hat_dot=self.observer.vector_field(E_hat, z_obs, u_nn),
+            compensator_dot=dc_dot,
+        )
+
+    def _evaluate(self, t: Array, x: LoopState, held: Held) -> tuple[Signals, LinearPart]:
         yc = self.command(t)
         y = self.plant.output(x.plant)
         y_meas = y + held.y_noise
-        y_ref = self.reference.output(x.reference)
-        e = yc - y_meas
-        u_ec = self.controller.output(x.controller, e)
-        nc = self.controller.order
-        z = jnp.concatenate(
-            [
-                jnp.reshape(y_ref - y_meas, (1,)),
-                x.reference[x.reference.shape[0] - nc :] - x.controller,
-            ]
-        )  # x_cl - xc; nc may be 0
         if self.network_enabled:
             u_nn = self.network.output(x.M, x.N, held.eta)
         else:
             u_nn = jnp.zeros_like(y)
-        if self.compensator is None:
-            u_dc = jnp.zeros_like(y)
-            z_obs = z
-        else:
-            u_dc = self.compensator.output(x.compensator, z)
-            z_obs = jnp.concatenate([z, x.compensator])
-        # (12) and (23): u_dc enters in the same channel as u_NN (see _compensator.py)
-        u = u_ec - u_nn - u_dc
+        lp = self.linear_part(x.controller, x.reference, x.E_hat, x.compensator, y_meas, yc, u_nn)
         xi, z0 = self.plant.split(x.plant)
         q = self.model.F0.shape[0]
         E = x.reference - jnp.concatenate([xi, z0[:q], x.controller])  # (18)
         if self.compensator is not None:
             E = jnp.concatenate([E, x.compensator])
-        u_plant = self.disturbance.plant_input(t, u)
-        return Signals(yc, y, y_meas, y_ref, u_ec, u_nn, u_dc, u, u_plant, z, z_obs, E)
+        u_plant = self.disturbance.plant_input(t, lp.u)
+        s = Signals(
+            yc, y, y_meas, lp.y_ref, lp.u_ec, u_nn, lp.u_dc, lp.u, u_plant, lp.z, lp.z_obs, E
+        )
+        return s, lp
+
+    def signals(self, t: Array, x: LoopState, held: Held) -> Signals:
+        """All signals at time ``t`` for state ``x`` and the sampler's ``held`` values."""
+        return self._evaluate(t, x, held)[0]
 
     def vector_field(self, t: Array, x: LoopState, held: Held) -> LoopState:
         """Right-hand side of the continuous part, the sampler's values held."""
-        s = self.signals(t, x, held)
+        s, lp = self._evaluate(t, x, held)
         if self.network_enabled:
             M_dot, N_dot = self.network.weight_rates(
                 x.M, x.N, held.eta, x.E_hat, self.P @ self.observer.bbar
             )
         else:
             M_dot, N_dot = jnp.zeros_like(x.M), jnp.zeros_like(x.N)
-        if self.compensator is None:
-            dc_dot = x.compensator
-        else:
-            dc_dot = self.compensator.vector_field(x.compensator, s.z)
         return LoopState(
             plant=self.disturbance.active_plant(t, self.plant).vector_field(x.plant, s.u_plant),
-            controller=self.controller.vector_field(x.controller, s.yc - s.y_meas),
-            reference=self.reference.vector_field(x.reference, s.yc),
-            E_hat=self.observer.vector_field(x.E_hat, s.z_obs, s.u_nn),
-            compensator=dc_dot,
+            controller=lp.controller_dot,
+            reference=lp.reference_dot,
+            E_hat=lp.E_hat_dot,
+            compensator=lp.compensator_dot,
             M=M_dot,
             N=N_dot,
         )

@@ -49,7 +49,11 @@ class AdaptiveElement(eqx.Module):
 
     def sigma(self, N: Array, eta: Array) -> Array:
         """``sigma(N^T eta)``, shape ``(n2 + 1,)``."""
-        s, _ = self._squash(N.T @ eta)
+        return self.sigma_of(N.T @ eta)
+
+    def sigma_of(self, v: Array) -> Array:
+        """``sigma(v)`` for the hidden layer's input ``v = N^T eta``."""
+        s, _ = self._squash(v)
         return jnp.concatenate([jnp.reshape(self.bias, (1,)), s])
 
     def output(self, M: Array, N: Array, eta: Array) -> Array:
@@ -66,15 +70,19 @@ class AdaptiveElement(eqx.Module):
 
         ``sigma'`` is the Jacobian of ``sigma`` (zero first row: the bias unit).
         """
-        v = N.T @ eta
+        r = E_hat @ Pb
+        M_dot, g = self.rates_of(M, N.T @ eta, r)
+        N_dot = -self.G * (r * jnp.outer(eta, g) + self.k * N)
+        return M_dot, N_dot
+
+    def rates_of(self, M: Array, v: Array, r: Array) -> tuple[Array, Array]:
+        """``M'`` of (22) and ``g = M^T sigma'`` (shape ``(n2,)``, so that
+        ``N' = -G [r eta g^T + k N]``), from ``v = N^T eta`` and ``r = E_hat^T P bbar``."""
         s, ds = self._squash(v)
         sigma = jnp.concatenate([jnp.reshape(self.bias, (1,)), s])
-        r = E_hat @ Pb
         sigma_prime_v = jnp.concatenate([jnp.zeros(1, v.dtype), ds * v])
         M_dot = -self.F * ((sigma - sigma_prime_v) * r + self.k * M)
-        M_sigma_prime = M[1:] * ds  # M^T sigma', shape (n2,)
-        N_dot = -self.G * (r * jnp.outer(eta, M_sigma_prime) + self.k * N)
-        return M_dot, N_dot
+        return M_dot, M[1:] * ds
 
 
 def initial_weights(

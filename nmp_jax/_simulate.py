@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, LoopState, Signals
+from ._lowered import lower
 from ._solvers import ADAPTIVE_SOLVERS, SOLVERS, explicit_rk_step, make_solver, tableau_of
 
 
@@ -272,6 +273,65 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
     return x, ok
 
 
+def _where(c: Array, a, b):
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
+
+
+def _max_abs(x) -> Array:
+    leaves = [jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(x) if a.size]
+    return functools.reduce(jnp.maximum, leaves)
+
+
+def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
+    """The solver on one flat vector (adaptive steps, the diffrax stepper, implicit
+    solvers); the loop's own functions see the LoopState. Returns ``(x0, to_state,
+    advance)``; ``advance(t, x, held)`` gives ``(x(t + Ts), ok, signals at t, u_end)``
+    with ``u_end(keep)`` the controller output ``u(t_{k+1}^-)``."""
+    x0, unravel = jax.flatten_util.ravel_pytree(loop.initial_state())
+
+    def vf(t, x, held):
+        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held))[0]
+
+    term = diffrax.ODETerm(vf)
+
+    def advance(t, x, held):
+        s = loop.signals(t, unravel(x), held)
+        x_new, ok = _interval(loop, config, solver, term, vf, t, x, held)
+
+        def u_end(keep):
+            t1 = t + loop.sample_period
+            return loop.signals(t1, unravel(jnp.where(keep, x_new, x)), held).u
+
+        return x_new, ok, s, u_end
+
+    return x0, unravel, advance
+
+
+def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
+    """Fixed-step explicit Runge-Kutta on the lowered loop (:mod:`._lowered`); the same
+    contract as :func:`_flat_path`."""
+    low = lower(loop)
+    Ts = loop.sample_period
+    dt = Ts / config.substeps
+
+    def vf(t, s, c):
+        return low.rates(t, s, c)[0]
+
+    def advance(t, x, held):
+        s0, c = low.start(x, held)
+        k0, sig = low.rates(t, s0, c)
+        s = s0
+        for j in range(config.substeps):
+            s = explicit_rk_step(tableau, vf, t + j * dt, dt, s, c, k0 if j == 0 else None)
+
+        def u_end(keep):
+            return low.rates(t + Ts, _where(keep, s, s0), c)[1].u
+
+        return low.finish(s, x.N, c), jnp.array(True), sig, u_end
+
+    return low.to_fast(loop.initial_state()), low.to_loop_state, advance
+
+
 @eqx.filter_jit
 def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result:
     """Simulate the closed loop from ``t = 0`` to ``config.t1``.
@@ -295,48 +355,40 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     S = config.save_every
     Ts = loop.sample_period
     solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol)
-    # The solver works on one flat vector (fewer, larger fused kernels per stage than
-    # the seven-leaf LoopState); the loop's own functions see the LoopState.
-    x0_tree = loop.initial_state()
-    x0, unravel = jax.flatten_util.ravel_pytree(x0_tree)
-    dtype = x0.dtype
-
-    def vf(t, x, held):
-        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held))[0]
-
-    term = diffrax.ODETerm(vf)
+    tableau = tableau_of(config.solver)
+    dtype = loop.initial_state().plant.dtype
     zero = jnp.zeros((), dtype)
-
-    def observe(k, x, buffer, u_before, status, metrics):
-        """The sample update at t_k, the signals just after it, and the metrics."""
-        t = (k * Ts).astype(dtype)
-        xt = unravel(x)
-        buffer, held = loop.sample(k, buffer, xt, u_before)
-        s = loop.signals(t, xt, held)
-        alive = status == Status.FINISHED
-        metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
-        return t, xt, buffer, held, s, alive, metrics
+    if not config.adaptive and tableau is not None and config.stepper == "unrolled":
+        x0, to_state, advance = _lowered_path(loop, config, tableau)
+    else:
+        x0, to_state, advance = _flat_path(loop, config, solver)
 
     def sample_step(carry, k, record: bool):
         x, buffer, u_before, status, t_div, metrics = carry
-        t, xt, buffer, held, s, alive, metrics = observe(k, x, buffer, u_before, status, metrics)
+        t = (k * Ts).astype(dtype)
+        xt = to_state(x)
+        # the sample update at t_k
+        buffer, held = loop.sample(k, buffer, xt, u_before)
+        alive = status == Status.FINISHED
         rec = None
         if record:
             rec = jax.tree_util.tree_map(
-                lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s)
+                lambda a: jnp.where(alive, a, jnp.nan),
+                _record(loop, t, xt, loop.signals(t, xt, held)),
             )
         # A dead run keeps stepping from a harmless state so that no inf/NaN enters
         # the computation (nor, under grad, its cotangents).
-        x_in = jnp.where(alive, x, x0)
-        x_new, ok = _interval(loop, config, solver, term, vf, t, x_in, held)
+        x_in = _where(alive, x, x0)
+        x_new, ok, s, u_end = advance(t, x_in, held)
+        metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
         # NaN compares false, so test "not within the bound"
-        bad = ~(jnp.max(jnp.abs(x_new)) <= config.divergence_bound)
+        bad = ~(_max_abs(x_new) <= config.divergence_bound)
         failed = jnp.where(~ok, Status.SOLVER_FAILURE, Status.DIVERGED)
         new_status = jnp.where(alive & (~ok | bad), failed, status).astype(status.dtype)
         keep = new_status == Status.FINISHED
         t_div = jnp.where(alive & ~keep, t + Ts, t_div)
-        x = jnp.where(keep, x_new, x)
-        u_before = jnp.where(keep, loop.signals(t + Ts, unravel(x), held).u, zero)
+        x = _where(keep, x_new, x)
+        u_before = jnp.where(keep, u_end(keep), zero)
         return (x, buffer, u_before, new_status, t_div, metrics), rec
 
     if config.checkpoints is None:
@@ -366,7 +418,12 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     carry, recs = scan(save_block, carry0, jnp.arange(K // S))
     x, buffer, u_before, status, t_div, metrics = carry
     # the final instant t1, with its own sample update
-    t, xt, _, _, s, alive, metrics = observe(jnp.asarray(K), x, buffer, u_before, status, metrics)
+    t = (jnp.asarray(K) * Ts).astype(dtype)
+    xt = to_state(x)
+    _, held = loop.sample(jnp.asarray(K), buffer, xt, u_before)
+    s = loop.signals(t, xt, held)
+    alive = status == Status.FINISHED
+    metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
     last = jax.tree_util.tree_map(lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s))
     recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
     # the time axis is known exactly, divergence or not

@@ -57,13 +57,14 @@ def tableau_of(name: str) -> Tableau | None:
     return None
 
 
-def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args):
+def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args, k0=None):
     """One step of an explicit Runge-Kutta method, stages unrolled.
 
     The same arithmetic as diffrax's ``AbstractERK.step`` on fixed steps, but the
     stages are unrolled at trace time instead of run in a ``while_loop``; for the
     small systems here that loop's per-iteration cost dominates on CPU (see
     ``benchmarks/``). Stages that no output depends on (the FSAL stage) are skipped.
+    ``k0``, if given, is ``vf(t0, y0, args)`` already evaluated.
     """
     n = tableau.num_stages
     a = [np.zeros(0)] + [np.asarray(ai) for ai in tableau.a_lower]
@@ -89,7 +90,10 @@ def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args):
 
     ks = []
     for i in range(n):
-        ks.append(vf(t0 + c[i] * dt, combine(a[i], ks), args) if needed[i] else None)
+        if i == 0 and k0 is not None:
+            ks.append(k0)
+        else:
+            ks.append(vf(t0 + c[i] * dt, combine(a[i], ks), args) if needed[i] else None)
     return combine(b, ks)
 
 
