@@ -38,11 +38,12 @@ class FastState(eqx.Module):
 
 
 class StageState(eqx.Module):
-    """The state within one interval: ``N = alpha N_k + eta_k beta^T``."""
+    """The state within one interval: ``M = [m0; m]``, ``N = alpha N_k + eta_k beta^T``."""
 
     plant: Array
     lin: Array
-    M: Array
+    m0: Array
+    m: Array
     alpha: Array
     beta: Array
 
@@ -68,7 +69,7 @@ class LoweredLoop(eqx.Module):
     """:class:`ClosedLoop` with its linear parts as one matrix (see the module doc)."""
 
     loop: ClosedLoop
-    W: Array  # [lin'; u; y_ref; r] = W [lin; y_meas; yc; u_nn]
+    WT: Array  # W^T, where [lin'; u; y_ref; r] = W [lin; y_meas; yc; u_nn]
     sizes: tuple[int, int, int, int] = eqx.field(static=True)  # controller .. compensator
 
     @property
@@ -90,13 +91,15 @@ class LoweredLoop(eqx.Module):
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
         eta = held.eta
         v0 = x.N.T @ eta
-        s = StageState(x.plant, x.lin, x.M, jnp.ones((), x.N.dtype), jnp.zeros_like(v0))
+        one = jnp.ones((), x.N.dtype)
+        s = StageState(x.plant, x.lin, x.M[0], x.M[1:], one, jnp.zeros_like(v0))
         return s, Interval(held, v0, eta @ eta)
 
     def finish(self, s: StageState, N0: Array, c: Interval) -> FastState:
         """Back to ``N`` at the end of the interval."""
         N = s.alpha * N0 + jnp.outer(c.held.eta, s.beta)
-        return FastState(s.plant, s.lin, s.M, N)
+        M = jnp.concatenate([jnp.reshape(s.m0, (1,)), s.m])
+        return FastState(s.plant, s.lin, M, N)
 
     def rates(self, t: Array, s: StageState, c: Interval) -> tuple[StageState, StageSignals]:
         """The right-hand side in the interval's coordinates, and the signals at ``t``."""
@@ -106,21 +109,24 @@ class LoweredLoop(eqx.Module):
         y_meas = y + c.held.y_noise
         if loop.network_enabled:
             v = s.alpha * c.v0 + c.eta2 * s.beta  # N^T eta
-            u_nn = s.M @ net.sigma_of(v)  # (16)
+            u_nn = net.output_of(s.m0, s.m, v)  # (16)
         else:
             u_nn = jnp.zeros_like(y)
+        # w^T W^T, not W w: the batch axis of vmap stays first
         w = jnp.concatenate([s.lin, jnp.stack([y_meas, yc.astype(y.dtype), u_nn])])
-        out = self.W @ w
+        out = w @ self.WT
         lin_dot, u, y_ref, r = out[:n], out[n], out[n + 1], out[n + 2]
         u_plant = loop.disturbance.plant_input(t, u)
         plant_dot = loop.disturbance.active_plant(t, loop.plant).vector_field(s.plant, u_plant)
         if loop.network_enabled:
-            M_dot, g = net.rates_of(s.M, v, r)  # (22)
+            m0_dot, m_dot, g = net.rates_of(s.m0, s.m, v, r)  # (22)
             alpha_dot = -net.G * net.k * s.alpha
             beta_dot = -net.G * (r * g + net.k * s.beta)
         else:
-            M_dot, alpha_dot, beta_dot = (jnp.zeros_like(a) for a in (s.M, s.alpha, s.beta))
-        rates = StageState(plant_dot, lin_dot, M_dot, alpha_dot, beta_dot)
+            m0_dot, m_dot, alpha_dot, beta_dot = (
+                jnp.zeros_like(a) for a in (s.m0, s.m, s.alpha, s.beta)
+            )
+        rates = StageState(plant_dot, lin_dot, m0_dot, m_dot, alpha_dot, beta_dot)
         return rates, StageSignals(y, y_ref, u, u_nn)
 
 
@@ -142,4 +148,4 @@ def lower(loop: ClosedLoop) -> LoweredLoop:
         return jnp.concatenate([*rates, jnp.stack([lp.u, lp.y_ref, e_hat @ Pb])])
 
     W = jax.jacfwd(f)(jnp.zeros(n + 3, x.plant.dtype))
-    return LoweredLoop(loop, W, sizes)
+    return LoweredLoop(loop, W.T, sizes)

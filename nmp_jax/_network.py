@@ -71,18 +71,23 @@ class AdaptiveElement(eqx.Module):
         ``sigma'`` is the Jacobian of ``sigma`` (zero first row: the bias unit).
         """
         r = E_hat @ Pb
-        M_dot, g = self.rates_of(M, N.T @ eta, r)
+        m0_dot, m_dot, g = self.rates_of(M[0], M[1:], N.T @ eta, r)
         N_dot = -self.G * (r * jnp.outer(eta, g) + self.k * N)
-        return M_dot, N_dot
+        return jnp.concatenate([jnp.reshape(m0_dot, (1,)), m_dot]), N_dot
 
-    def rates_of(self, M: Array, v: Array, r: Array) -> tuple[Array, Array]:
-        """``M'`` of (22) and ``g = M^T sigma'`` (shape ``(n2,)``, so that
-        ``N' = -G [r eta g^T + k N]``), from ``v = N^T eta`` and ``r = E_hat^T P bbar``."""
+    def rates_of(self, m0: Array, m: Array, v: Array, r: Array) -> tuple[Array, Array, Array]:
+        """(22) from ``v = N^T eta`` and ``r = E_hat^T P bbar``, with ``M = [m0; m]``
+        split at the bias unit: ``(m0', m', g)``, ``g = M^T sigma'`` of shape ``(n2,)``
+        (so that ``N' = -G [r eta g^T + k N]``)."""
         s, ds = self._squash(v)
-        sigma = jnp.concatenate([jnp.reshape(self.bias, (1,)), s])
-        sigma_prime_v = jnp.concatenate([jnp.zeros(1, v.dtype), ds * v])
-        M_dot = -self.F * ((sigma - sigma_prime_v) * r + self.k * M)
-        return M_dot, M[1:] * ds
+        m0_dot = -self.F * (self.bias * r + self.k * m0)
+        m_dot = -self.F * ((s - ds * v) * r + self.k * m)
+        return m0_dot, m_dot, m * ds
+
+    def output_of(self, m0: Array, m: Array, v: Array) -> Array:
+        """``u_NN`` of (16) from ``v = N^T eta``, with ``M = [m0; m]``."""
+        s, _ = self._squash(v)
+        return m0 * self.bias + jnp.sum(m * s)
 
 
 def initial_weights(
