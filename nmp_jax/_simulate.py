@@ -396,12 +396,18 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     else:
         scan = functools.partial(eqxi.scan, kind="checkpointed", checkpoints=config.checkpoints)
 
+    # reverse mode recomputes each step from its carry rather than storing its
+    # intermediates: fewer, smaller kernels per reverse step on CPU
+    def step(carry, k, record: bool):
+        f = functools.partial(sample_step, record=record)
+        return jax.checkpoint(f, prevent_cse=False)(carry, k)
+
     def save_block(carry, j):
         # record at the block's first sample, then S - 1 samples without recording
-        carry, rec = sample_step(carry, j * S, record=True)
+        carry, rec = step(carry, j * S, record=True)
         if S > 1:
             carry, _ = scan(
-                lambda c, k: (sample_step(c, k, record=False)[0], None),
+                lambda c, k: (step(c, k, record=False)[0], None),
                 carry,
                 j * S + jnp.arange(1, S),
             )
