@@ -123,18 +123,19 @@ def main(argv: list[str] | None = None) -> int:
             )
             _save(out, f"throughput_{dtype}", res[f"throughput_{dtype}"])
 
+    # the two sections write separate files, so that rerunning one keeps the other
     if "gradient" in only:
         _log(f"gradient cost, cases {s.grad_cases}")
-        res.setdefault("gradient", {})["cost"] = suite.gradient_cost(s)
+        res["gradient"] = {"cost": suite.gradient_cost(s)}
+        _save(out, "gradient", res["gradient"])
     if "memory" in only and s.mem_horizons:
         mem = []
         for ck in s.mem_checkpoints:
             for t1 in s.mem_horizons:
                 _log(f"gradient memory t1 = {t1:g} s, checkpoints = {ck} (fresh subprocess)")
                 mem.append(run_worker("gradient_memory", {"t1": t1, "checkpoints": ck}, x64=True))
-        res.setdefault("gradient", {})["memory"] = mem
-    if "gradient" in res:
-        _save(out, "gradient", res["gradient"])
+        res["memory"] = {"rows": mem}
+        _save(out, "memory", res["memory"])
 
     if "sweep" in only:
         res["sweep"] = []
@@ -186,22 +187,20 @@ def main(argv: list[str] | None = None) -> int:
 
 _SAVED = (
     "agreement", "latency", "flops", "throughput_float64", "throughput_float32", "gradient",
-    "sweep", "profile",
+    "memory", "sweep", "profile",
 )  # fmt: skip
 
 
 def _merge_saved(res: dict[str, Any], out: Path) -> None:
-    """Fill the sections not run now from ``out``'s JSON files (``gradient`` key by key)."""
+    """Fill the sections not run now from ``out``'s JSON files."""
     for name in _SAVED:
         f = out / f"{name}.json"
-        if not f.exists():
-            continue
-        saved = json.loads(f.read_text())
-        if name not in res:
-            res[name] = saved
-        elif name == "gradient":
-            res[name] = {**saved, **res[name]}
-            _save(out, name, res[name])
+        if name not in res and f.exists():
+            res[name] = json.loads(f.read_text())
+    # an older gradient.json held both sections; its memory rows fill a missing memory
+    legacy = res.get("gradient", {}).pop("memory", None)
+    if legacy is not None and "memory" not in res:
+        res["memory"] = {"rows": legacy}
 
 
 def _achieved(res: dict[str, Any]) -> list[tuple[str, float, float]]:

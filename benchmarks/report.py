@@ -116,7 +116,7 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             for g in grad
         ]
         add("gradient <= 4x forward", "; ".join(parts), all(g["ratio"] <= 4 for g in grad))
-    mem = res.get("gradient", {}).get("memory", [])
+    mem = res.get("memory", {}).get("rows", [])
     ck = sorted((m for m in mem if m.get("checkpoints") is not None), key=lambda m: m["t1"])
     if len(ck) >= 2:
         a, b = ck[0], ck[-1]
@@ -348,11 +348,12 @@ def markdown(res: dict[str, Any]) -> str:
             rows,
         )
         L.append("")
-    if g.get("memory"):
+    mem_rows = res.get("memory", {}).get("rows", [])
+    if mem_rows:
         L.append("## Gradient memory against horizon (single run, a fresh process each)")
         L.append("")
         rows = []
-        for r in sorted(g["memory"], key=lambda r: (str(r["checkpoints"]), r["t1"])):
+        for r in sorted(mem_rows, key=lambda r: (str(r["checkpoints"]), r["t1"])):
             rows.append([
                 f"{r['t1']:g}", _fmt(r["checkpoints"]), _fmt(r["xla"].get("temp_size_mib")),
                 _fmt(r["rss_peak_mib"]), _fmt(r["rss_after_compile_mib"] - r["rss_before_compile_mib"]),

@@ -383,3 +383,118 @@ def test_static_controller_runs():
     x_ss = np.linalg.solve(Acl, -np.array([dc, 0.0]))
     np.testing.assert_allclose(float(r.y[-1]), x_ss[0], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(r.y), np.asarray(r.y_ref), atol=1e-12)
+
+
+# ======================================================================================
+# 16. The lowered fixed-step path (nmp_jax._lowered) against the modules' own functions
+# ======================================================================================
+
+LOWERED_CASES = {
+    "paper": dict(),
+    "printed-observer": dict(observer={"variant": "printed"}),
+    "no-compensator": dict(compensator={"enabled": False}),
+    "no-network": dict(network={"enabled": False}),
+    "disturbed": dict(
+        disturbance=nj.DisturbanceConfig(
+            noise_std=0.05, input_constant=0.1, input_step=0.3, input_step_time=0.0,
+            saturation=0.7,
+        ),
+        fault=nj.FaultConfig("z1_z1", 0.5, 0.0),
+    ),  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("case", list(LOWERED_CASES))
+def test_lowered_rates_match_vector_field(case):
+    """On random states, ``N = alpha N_k + eta beta^T``, the lowered right-hand side
+    equals ClosedLoop.vector_field (the LoopState's rates, ``N' = alpha' N_k + eta
+    beta'^T``) and its signals equal ClosedLoop.signals."""
+    from nmp_jax._closed_loop import Held
+    from nmp_jax._lowered import StageState, lower
+
+    s = paper_scenario(**LOWERED_CASES[case])
+    loop = build_jit(s)
+    low = lower(loop)
+    rng = np.random.default_rng(5)
+    x0 = loop.initial_state()
+    for trial in range(4):
+        x = jax.tree_util.tree_map(lambda a: jnp.asarray(rng.normal(size=a.shape)), x0)
+        eta = jnp.asarray(rng.normal(size=loop.n_eta))
+        held = Held(eta, jnp.asarray(rng.normal() * 0.1))
+        t = jnp.asarray(rng.uniform(0.0, 30.0))
+        alpha, beta = jnp.asarray(rng.uniform(0.5, 1.5)), jnp.asarray(rng.normal(size=x.M[1:].shape))
+        s0, c = low.start(low.to_fast(x), held)
+        st = StageState(s0.plant, s0.lin, s0.m0, s0.m, alpha, beta)
+        N = alpha * x.N + jnp.outer(eta, beta)
+        xN = eqx.tree_at(lambda q: q.N, x, N)
+        want = loop.vector_field(t, xN, held)
+        sig = loop.signals(t, xN, held)
+        got, gsig = low.rates(t, st, c)
+        wfast = low.to_fast(want)
+        pairs = [
+            ("plant", got.plant, wfast.plant),
+            ("lin", got.lin, wfast.lin),
+            ("M", jnp.concatenate([got.m0[None], got.m]), want.M),
+            ("N", got.alpha * x.N + jnp.outer(eta, got.beta), want.N),
+            ("y", gsig.y, sig.y),
+            ("y_ref", gsig.y_ref, sig.y_ref),
+            ("u", gsig.u, sig.u),
+            ("u_nn", gsig.u_nn, sig.u_nn),
+        ]
+        for name, a, b in pairs:
+            scale = max(1.0, float(np.max(np.abs(np.asarray(b)), initial=0.0)))
+            np.testing.assert_allclose(
+                np.asarray(a), np.asarray(b), rtol=0, atol=1e-12 * scale,
+                err_msg=f"{case} trial {trial}: {name}",
+            )  # fmt: skip
+        back = low.to_loop_state(low.to_fast(x))
+        assert all(
+            np.array_equal(a, b)
+            for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(x), strict=True)
+        )
+
+
+@pytest.mark.parametrize(
+    "sim", [dict(), dict(substeps=2), dict(solver="bosh3")], ids=["rk4", "rk4-substeps2", "bosh3"]
+)
+def test_lowered_path_matches_flat_path(sim):
+    """The default ("unrolled", lowered) stepper and the diffrax stepper (the solver's
+    own step on the flat state, ClosedLoop.vector_field) give the same run to roundoff,
+    with noise, a disturbance, a fault and the network active."""
+    s = paper_scenario(
+        t1=3.0, network={"M0": ADAPTIVE_M0}, **LOWERED_CASES["disturbed"], **sim
+    )
+    loop = build_jit(s)
+    fast = nj.simulate(loop, s.simulation)
+    flat = nj.simulate(loop, dataclasses.replace(s.simulation, stepper="diffrax"))
+    assert fast.status_name == flat.status_name == "finished"
+    for name in nj.Result.ARRAYS + ("M_final", "N_final"):
+        a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(flat, name))
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12, err_msg=name)
+    for name in ("sum_e2", "sum_t_abs_e", "sum_u2", "max_abs_e", "max_abs_u", "max_abs_u_nn"):
+        a, b = getattr(fast.metrics, name), getattr(flat.metrics, name)
+        assert float(a) == pytest.approx(float(b), rel=1e-11, abs=1e-12), name
+    assert int(fast.metrics.count) == int(flat.metrics.count)
+    assert np.max(np.abs(np.asarray(fast.u_nn))) > 1e-3
+
+
+def test_lowered_path_gradient_matches_flat_path_and_finite_differences():
+    """Reverse mode through the lowered path (W depends on Q through P of (22)) equals
+    reverse mode through the flat path, and central differences."""
+    s = adaptive_scenario(t1=2.0, network={"M0": ADAPTIVE_M0})
+    q0 = np.array([1.0, 2.0])
+
+    def loss(q, stepper):
+        Q = jnp.diag(jnp.concatenate([q, jnp.ones(4)]))
+        sc = eqx.tree_at(lambda a: a.Q, s, Q, is_leaf=lambda a: a is None)
+        cfg = dataclasses.replace(sc.simulation, stepper=stepper)
+        r = nj.simulate(nj.build(sc, checks=False), cfg)
+        return r.metrics.sum_e2 + jnp.sum(r.M_final**2)
+
+    g_fast = jax.jit(jax.grad(lambda q: loss(q, "unrolled")))(jnp.asarray(q0))
+    g_flat = jax.jit(jax.grad(lambda q: loss(q, "diffrax")))(jnp.asarray(q0))
+    np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_flat), rtol=1e-9)
+    f = jax.jit(lambda q: loss(q, "unrolled"))
+    fd = central_fd_richardson(lambda q: float(f(jnp.asarray(q))), q0, 1e-3 * q0)
+    np.testing.assert_allclose(np.asarray(g_fast), fd, rtol=1e-5)
+    assert np.all(np.abs(fd) > 0)

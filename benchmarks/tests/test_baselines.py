@@ -103,3 +103,23 @@ def test_targets_report_missing_sections_as_not_measured():
     rows = {t["target"]: t for t in report.targets(res)}
     assert rows["warm single run of the 90 s example <= 20 ms"]["met"] is False
     assert all(t["met"] is None for k, t in rows.items() if "single run" not in k)
+
+
+def test_gradient_and_memory_sections_keep_separate_files(tmp_path):
+    """``--only gradient --merge`` must not drop the memory rows (nor the reverse): the
+    sections have their own files, and an older gradient.json holding both is split."""
+    import json
+
+    from benchmarks.__main__ import _merge_saved
+
+    cost = {"rows": [{"batch": 0, "checkpoints": None, "ratio": 3.0}]}
+    mem = [{"t1": 90.0, "checkpoints": 64}]
+    (tmp_path / "gradient.json").write_text(json.dumps({"cost": cost, "memory": mem}))
+    res: dict = {}
+    _merge_saved(res, tmp_path)
+    assert res["gradient"] == {"cost": cost} and res["memory"] == {"rows": mem}
+    # a fresh gradient section with a saved memory.json: both kept
+    (tmp_path / "memory.json").write_text(json.dumps({"rows": mem}))
+    res = {"gradient": {"cost": {"rows": []}}}
+    _merge_saved(res, tmp_path)
+    assert res["gradient"] == {"cost": {"rows": []}} and res["memory"] == {"rows": mem}
