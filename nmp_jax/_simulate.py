@@ -66,9 +66,11 @@ class SimulationConfig(eqx.Module):
         Keep every ``save_every``-th sample in the result (down-sampling).
     stepper
         Fixed-step explicit solvers: ``"unrolled"`` (default) runs the solver's Butcher
-        tableau with its stages unrolled; ``"diffrax"`` calls the solver's own
-        ``step`` (identical numbers, slower on CPU). Implicit solvers always use
-        ``"diffrax"``.
+        tableau with its stages unrolled on the lowered loop (:mod:`nmp_jax._lowered`:
+        the linear parts as one matrix, ``N`` in rank-one coordinates over each
+        interval); ``"diffrax"`` calls the solver's own ``step`` on the flat state with
+        :meth:`ClosedLoop.vector_field` (the same numbers to roundoff, slower on CPU).
+        Implicit solvers and adaptive steps always use ``"diffrax"``.
     checkpoints
         ``None``: plain ``lax.scan`` (reverse mode stores every step). An integer:
         online (treeverse) checkpointing with that many checkpoints, so reverse-mode
