@@ -8,6 +8,7 @@ built and simulated under one ``vmap``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -365,6 +366,17 @@ def _require(key: str, ok: bool, message: str) -> None:
         raise ScenarioError(key, message)
 
 
+def require_int(key: str, value: Any, minimum: int, *, optional: bool = False) -> None:
+    """Raise :class:`ScenarioError` naming ``key`` unless ``value`` is an integer (not a
+    bool) ``>= minimum``, or ``None`` when ``optional``."""
+    if optional and value is None:
+        return
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not (ok and value >= minimum):
+        either = "None or " if optional else ""
+        raise ScenarioError(key, f"must be {either}an integer >= {minimum}, got {value!r}")
+
+
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     """A validated :class:`Scenario` from a nested dict (parsed TOML).
 
@@ -630,7 +642,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     # sizes beyond any sensible scenario (typos): refused before they exhaust memory
     n_eta = eta_length(network.window, plant.relative_degree)
     _require(
-        "network.hidden",
+        "network.window" if n_eta > network.hidden else "network.hidden",
         n_eta * network.hidden <= MAX_WEIGHTS,
         f"hidden={network.hidden} with window n1={network.window} gives "
         f"{n_eta * network.hidden} weights in N, more than {MAX_WEIGHTS}",
@@ -700,6 +712,7 @@ def validate(scenario: Scenario) -> None:
     Abar Hurwitz (the controller stabilises the design model), ``Q`` positive definite,
     ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
     """
+    _ = scenario.delay_steps  # d a whole multiple of Ts (raises naming network.delay)
     ref = reference_model(scenario.model, scenario.controller)
     nx, nz = ref.Abar.shape[0], ref.Cbar.shape[0]
     _shape_checks(scenario, nx, nz)
@@ -732,10 +745,22 @@ def validate(scenario: Scenario) -> None:
         )
 
 
-@eqx.filter_jit
 def _design_verdicts(scenario: Scenario) -> tuple[list[tuple[Array, str]], dict[str, Array]]:
-    # compiled once per scenario structure: a sweep or a fuzzer validates many
-    # scenarios, and the eager design costs ~0.4 s of op-by-op dispatch each
+    # the design needs neither the horizon and solver nor Ts and d: fixed values for
+    # these static fields keep one compiled check per design structure
+    neutral = dataclasses.replace(
+        scenario,
+        simulation=SimulationConfig(),
+        sample_period=1.0,
+        network=dataclasses.replace(scenario.network, delay=1.0),
+    )
+    return _design_verdicts_jit(neutral)
+
+
+@eqx.filter_jit
+def _design_verdicts_jit(scenario: Scenario) -> tuple[list[tuple[Array, str]], dict[str, Array]]:
+    # compiled, not eager: the eager design costs ~0.4 s of op-by-op dispatch, and
+    # loading (or fuzzing) many scenarios of one structure repeats it
     loop = build(scenario, checks=False)
     finite = {name: jnp.all(jnp.isfinite(getattr(loop, name))) for name in ("P", "M0", "N0")}
     return loop.design_checks(), finite

@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._metrics import run_metrics
-from ._scenario import Scenario, ScenarioError, build, scenario_to_toml
+from ._scenario import Scenario, ScenarioError, build, require_int, scenario_to_toml
 from ._simulate import SimulationConfig, Status, simulate
 
 PerturbationKind = Literal["uniform", "normal", "grid", "structural"]
@@ -403,11 +403,9 @@ def sweep(
         default_perturbations(scenario) if perturbations is None else perturbations
     )
     plan = make_plan(scenario, perturbations, n)
-    for name, v, lowest in (("chunk_size", chunk_size, 1), ("first_index", first_index, 0)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lowest:
-            raise ScenarioError(name, f"must be an integer >= {lowest}, got {v!r}")
-    if traces is not None and (isinstance(traces, bool) or not int(traces) >= 1):
-        raise ScenarioError("traces", f"must be None or an integer >= 1, got {traces!r}")
+    require_int("chunk_size", chunk_size, 1)
+    require_int("first_index", first_index, 0)
+    require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
     devices = list(jax.devices() if devices is None else devices)
@@ -589,11 +587,14 @@ def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any
     if unknown:
         raise ScenarioError(sorted(unknown)[0], "unknown section; known: [sweep], [[perturbation]]")
     settings = data.get("sweep", {})
-    bad = set(settings) - {"n", "seed", "chunk_size", "traces"}
+    lowest = {"n": 1, "seed": 0, "chunk_size": 1, "traces": 1}
+    bad = set(settings) - set(lowest)
     if bad:
         raise ScenarioError(
             f"sweep.{sorted(bad)[0]}", "unknown key; known: n, seed, chunk_size, traces"
         )
+    for k, v in settings.items():
+        require_int(f"sweep.{k}", v, lowest[k])
     fields = {f.name for f in dataclasses.fields(Perturbation)}
     perts = []
     for i, table in enumerate(data.get("perturbation", [])):

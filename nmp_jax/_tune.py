@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._scenario import Scenario, ScenarioError, build
+from ._scenario import Scenario, ScenarioError, build, require_int
 from ._simulate import Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, make_plan, perturbed
 
@@ -49,6 +49,12 @@ class LossWeights:
     effort: float = 0.0
     weight_norm: float = 0.0
     divergence: float = 100.0
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ScenarioError(f"weights.{f.name}", f"must be a finite number >= 0, got {v!r}")
 
 
 def loss_terms(result: Result, sample_period: float, t1: float) -> dict[str, jax.Array]:
@@ -280,15 +286,12 @@ class Objective(eqx.Module):
     checkpoints: int | None = eqx.field(default=64, static=True)
 
     def __check_init__(self):
-        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or self.batch < 0:
-            raise ScenarioError("batch", f"must be an integer >= 0, got {self.batch!r}")
+        require_int("batch", self.batch, 0)
         if self.robust not in ("mean", "cvar"):
             raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
         if not 0 < self.alpha <= 1:
             raise ScenarioError("alpha", f"must lie in (0, 1], got {self.alpha!r}")
-        c = self.checkpoints
-        if c is not None and (isinstance(c, bool) or not isinstance(c, int) or c < 1):
-            raise ScenarioError("checkpoints", f"must be None or an integer >= 1, got {c!r}")
+        require_int("checkpoints", self.checkpoints, 1, optional=True)
 
     def _config(self):
         sim = self.scenario.simulation
@@ -409,8 +412,9 @@ def tune(
     min_delta
         See ``patience``.
     out
-        Folder: ``state.npz`` (``theta`` and the optimiser state, after every step, so a
-        killed run continues) and ``history.json``.
+        Folder: ``state.npz`` (``theta``, the optimiser state, the tuned paths and the
+        history, written atomically after every step, so a killed run continues) and a
+        readable copy of the history, ``history.json``.
     resume
         Continue from ``out/state.npz`` if it is there.
     progress
@@ -422,12 +426,8 @@ def tune(
     -------
     TuneResult
     """
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ScenarioError("steps", f"must be an integer >= 1, got {steps!r}")
-    if patience is not None and (
-        isinstance(patience, bool) or not isinstance(patience, int) or patience < 1
-    ):
-        raise ScenarioError("patience", f"must be None or an integer >= 1, got {patience!r}")
+    require_int("steps", steps, 1)
+    require_int("patience", patience, 1, optional=True)
     if not min_delta >= 0:
         raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
@@ -435,18 +435,34 @@ def tune(
     opt_state = optimizer.init(theta)
     history: dict[str, list] = {"loss": [], "params": [], "grad_norm": [], "wall_s": []}
     start = 0
+    paths = [t.path for t in objective.tunables]
     out = None if out is None else Path(out)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         state_file = out / "state.npz"
         if resume and state_file.exists():
             with np.load(state_file, allow_pickle=False) as f:
+                saved = json.loads(str(f["params"])) if "params" in f.files else None
+                if saved is not None and saved != paths:
+                    raise ScenarioError(
+                        "out",
+                        f"{state_file} belongs to a run tuning {saved}, not {paths}; "
+                        "resume with the same parameters, or start afresh (no resume, "
+                        "or another folder)",
+                    )
                 flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
                 start = int(f["step"])
-                # the history travels in the same atomic file as theta: a kill between
-                # two writes cannot leave them a step apart
-                history = json.loads(str(f["history"]))
+                # the history travels in the same atomic file as theta, so a kill between
+                # two writes cannot leave them a step apart (older files: history.json)
+                if "history" in f.files:
+                    history = json.loads(str(f["history"]))
+                else:
+                    history = json.loads((out / "history.json").read_text())
             treedef = jax.tree_util.tree_structure((theta, opt_state))
+            if treedef.num_leaves != len(flat):
+                raise ScenarioError(
+                    "out", f"{state_file} was written by another optimiser; start afresh"
+                )
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
 
     def step(theta, opt_state):
@@ -483,6 +499,7 @@ def tune(
                 step=i + 1,
                 n_leaves=len(leaves),
                 history=np.asarray(json.dumps(history)),
+                params=np.asarray(json.dumps(paths)),
                 **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
             )
             (out / "state.tmp.npz").replace(out / "state.npz")

@@ -389,13 +389,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except OSError as e:
         # an unreadable input or unwritable --out: name the path
-        where = e.filename if e.filename is not None else ""
-        print(f"nmp-jax: error: {where}: {e.strerror or e}", file=sys.stderr)
+        where = "" if e.filename is None else f"{e.filename}: "
+        print(f"nmp-jax: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("nmp-jax: interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # noqa: BLE001 - the command line never shows a traceback
+    except Exception as e:  # the command line never shows a traceback
         if os.environ.get("NMP_JAX_TRACEBACK"):
             raise
         first = (str(e).strip().splitlines() or [""])[0]

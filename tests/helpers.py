@@ -411,7 +411,7 @@ BAD_DICTS = [
     ("save-every-not-divisor", {"simulation": {"save_every": 7}}, "simulation.save_every", "divide"),
     ("hidden-zero", {"network": {"hidden": 0}}, "network.hidden", ">= 1"),
     ("hidden-huge", {"network": {"hidden": 10**9}}, "network.hidden", "weights"),
-    ("window-huge", {"network": {"window": 10**6}}, "network.hidden", "weights"),
+    ("window-huge", {"network": {"window": 10**6}}, "network.window", "weights"),
     ("delay-huge", {"network": {"delay": 1e5}}, "network.delay", "sample periods"),
     ("buffer-huge", {"network": {"delay": 1e3, "window": 1000}}, "network.delay", "ring buffer"),
     ("command-period-zero", {"command": {"period": 0.0}}, "command.period", "> 0"),
@@ -490,3 +490,14 @@ def to_toml(data: dict) -> str:
         if isinstance(v, dict)
     ]
     return "\n".join(top + tables) + "\n"
+
+
+def assert_same_runs(a: dict, b: dict, rtol: float = 0.0) -> None:
+    """Equal per-run sweep results; bitwise by default. Across batch sizes (chunking,
+    sharding) XLA vectorises differently, which moves the last bits: ``rtol=1e-12``."""
+    assert set(a) == set(b)
+    for k in a:
+        if rtol and np.issubdtype(a[k].dtype, np.floating):
+            np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=1e-14, err_msg=k)
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)

@@ -2,7 +2,8 @@
 buffer, and sweeps invariant to their chunking. The README's "Reliability" section quotes
 the example counts of :data:`EXAMPLES`.
 
-Sharding invariance (two host devices, in a subprocess) is in test_sweep.py.
+test_sweep.py holds the fixed-chunk check and sharding invariance (two host devices,
+in a subprocess); here hypothesis picks the chunk sizes.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from helpers import assert_same_runs
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -182,14 +184,8 @@ def _reference_runs():
 def test_sweep_results_do_not_depend_on_the_chunk_size(chunk):
     sc, perts = _short()
     runs = sweep(sc, perts, SWEEP_N, 7, chunk_size=chunk, progress=False).runs
-    ref = _reference_runs()
-    assert set(runs) == set(ref)
-    for k, v in ref.items():
-        if np.issubdtype(v.dtype, np.floating):
-            # a batch of another size is vectorised differently: the last bits move
-            np.testing.assert_allclose(runs[k], v, rtol=1e-12, atol=1e-14, err_msg=k)
-        else:
-            np.testing.assert_array_equal(runs[k], v, err_msg=k)
+    # a batch of another size is vectorised differently: the last bits move
+    assert_same_runs(runs, _reference_runs(), rtol=1e-12)
 
 
 def test_property_strategies_are_not_vacuous():

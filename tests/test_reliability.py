@@ -15,7 +15,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import equinox as eqx
@@ -112,6 +111,8 @@ CLI_BAD_ARGS = [
     ("tune-patience-zero", ["tune", "--config", "{cfg}", "--params", "F", "--patience", "0", "--out", "{tmp}/t"], "patience:"),
     ("tune-checkpoints-zero", ["tune", "--config", "{cfg}", "--params", "F", "--checkpoints", "0", "--out", "{tmp}/t"], "checkpoints"),
     ("not-a-number", ["sweep", "--config", "{cfg}", "--n", "many", "--out", "{tmp}/s"], "--n"),
+    ("tune-weight-nan", ["tune", "--config", "{cfg}", "--params", "F", "--w-ise", "nan", "--out", "{tmp}/t"], "weights.ise"),
+    ("sweep-file-bad-seed", ["sweep", "--config", "{cfg}", "--sweep", "{seed}", "--out", "{tmp}/s"], "sweep.seed"),
 ]  # fmt: skip
 
 
@@ -121,11 +122,28 @@ def test_cli_rejects_bad_arguments_in_one_line(name, argv, names, tmp_path, caps
     cfg.write_text(to_toml(SHORT))
     bad_sweep = tmp_path / "sweep.toml"
     bad_sweep.write_text("[[perturbation]]\npath = 'network.F'\nlow = 1\nhigh = 2\nbogus = 3\n")
-    argv = [a.format(tmp=tmp_path, cfg=cfg, sweep=bad_sweep) for a in argv]
+    bad_seed = tmp_path / "seed.toml"
+    bad_seed.write_text("[sweep]\nseed = 'a'\n")
+    argv = [a.format(tmp=tmp_path, cfg=cfg, sweep=bad_sweep, seed=bad_seed) for a in argv]
     rc, err = _cli(argv, capsys)
     assert rc == 2
     line = _one_clean_line(err)
     assert line.startswith("nmp-jax") and "error: " in line and names in line, line
+
+
+def test_cli_unexpected_error_is_one_line_unless_asked(monkeypatch, tmp_path, capsys):
+    def broken(args):
+        raise RuntimeError("a bug\nwith a second line")
+
+    monkeypatch.setattr(cli, "cmd_simulate", broken)
+    argv = ["simulate", "--out", str(tmp_path / "r")]
+    rc, err = _cli(argv, capsys)
+    assert rc == 1
+    line = _one_clean_line(err)
+    assert line.startswith("nmp-jax: internal error: RuntimeError: a bug (set NMP_JAX_TRACEBACK=1")
+    monkeypatch.setenv("NMP_JAX_TRACEBACK", "1")
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(argv)
 
 
 def test_cli_subprocess_exit_status_and_no_traceback(tmp_path):
@@ -286,10 +304,15 @@ def test_rerun_is_bit_identical(noisy):
 
 
 def test_jit_is_bit_identical(noisy):
+    # another compiled program (the seed traced inside an outer jit), called twice
     sc, first = noisy
-    f = eqx.filter_jit(lambda s: nj.run(s))
-    a, b = _arrays(f(sc)), _arrays(f(sc))
-    assert _bit_identical(a, b) and _bit_identical(a, first)
+    f = jax.jit(lambda seed: nj.run(_with_seed(sc, seed)))
+    a, b = _arrays(f(jnp.asarray(5, jnp.int32))), _arrays(f(jnp.asarray(5, jnp.int32)))
+    assert _bit_identical(a, b)
+    # against the run compiled on its own: the same numbers up to XLA's reordering
+    assert a["status"] == first["status"]
+    for k in nj.Result.ARRAYS:
+        np.testing.assert_allclose(a[k], first[k], rtol=0, atol=1e-12, err_msg=k)
 
 
 def test_vmap_is_bit_identical_on_rerun_and_matches_single_runs(noisy):
@@ -298,8 +321,8 @@ def test_vmap_is_bit_identical_on_rerun_and_matches_single_runs(noisy):
     seeds = jnp.asarray([4, 5, 6], jnp.int32)
     a, b = batched(seeds), batched(seeds)
     assert _bit_identical(_arrays(a), _arrays(b))
-    # against the single run of seed 5: XLA vectorises a batch differently, which moves
-    # the last bits (measured 1.3e-14), not more
+    # against the single run of seed 5: XLA may vectorise a batch differently and move
+    # the last bits (measured here: bit-identical), not more
     one = _arrays(a, 1)
     assert one["status"] == first["status"]
     for k in nj.Result.ARRAYS:
@@ -456,39 +479,38 @@ def test_fault_sweep_accounts_for_every_run(fault_sweep):
 
 
 TUNE_SCRIPT = """
-import sys, jax, optax
+import os, signal, sys, jax, optax
 jax.config.update("jax_enable_x64", True)
 import nmp_jax as nj
 from nmp_jax._tune import Objective, resolve_tunables, tune
 sc = nj.scenario_from_dict({"simulation": {"t1": 2.0}, "network": {"hidden": 4}})
 sc, tun = resolve_tunables(sc, ["F", "G", "k"])
 objective = Objective(sc, tuple(tun), checkpoints=None)
-for out in sys.argv[1:]:  # resume (or start) each folder, one compile for all
+kill_after = int(sys.argv[1])  # a real SIGKILL, from inside, right after that step's save
+
+
+def callback(step, loss):
+    if step + 1 == kill_after:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+for out in sys.argv[2:]:  # resume (or start) each folder, one compile for all
     tune(objective, steps=5, optimizer=optax.adam(0.05), patience=None, out=out,
-         progress=False)
+         progress=False, callback=callback if kill_after else None)
 """
 
 
 def test_killed_tuning_resumes_to_identical_results(tmp_path):
     broken, whole = tmp_path / "broken", tmp_path / "whole"
     cmd = [sys.executable, "-c", TUNE_SCRIPT]
-    proc = subprocess.Popen(cmd + [str(broken)], stderr=subprocess.DEVNULL)
-    state = broken / "state.npz"
-    deadline, step = time.time() + 300, 0
-    while time.time() < deadline and proc.poll() is None and step < 2:
-        try:
-            with np.load(state) as f:
-                step = int(f["step"])
-        except (OSError, ValueError, KeyError):  # not there yet, or being replaced
-            pass
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    with np.load(state) as f:
-        at_kill = int(f["step"])
-    assert 2 <= at_kill < 5, f"the kill should land mid-run (step {at_kill} of 5)"
+    killed = subprocess.run(cmd + ["2", str(broken)], capture_output=True, timeout=600)
+    assert killed.returncode == -signal.SIGKILL
+    with np.load(broken / "state.npz") as f:
+        assert int(f["step"]) == 2  # killed mid-run, after its second step
     # resume the killed run, then an unbroken one, in one process
-    subprocess.run(cmd + [str(broken), str(whole)], check=True, timeout=600, capture_output=True)
+    subprocess.run(
+        cmd + ["0", str(broken), str(whole)], check=True, timeout=600, capture_output=True
+    )
     hb = json.loads((broken / "history.json").read_text())
     hw = json.loads((whole / "history.json").read_text())
     assert len(hw["loss"]) == 5

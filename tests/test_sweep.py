@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import assert_same_runs
 
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation, summarize, sweep, wilson_interval
@@ -36,17 +37,6 @@ PERTS = [
 ]
 
 
-def _same_runs(a, b, rtol=0.0):
-    """Equal per-run results; bitwise by default. Across batch sizes (chunking,
-    sharding) XLA vectorises differently, which moves the last bits: rtol=1e-12."""
-    assert set(a) == set(b)
-    for k in a:
-        if rtol and np.issubdtype(a[k].dtype, np.floating):
-            np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=1e-14, err_msg=k)
-        else:
-            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-
-
 @pytest.fixture(scope="module")
 def reference_sweep():
     return sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=12, progress=False)
@@ -54,7 +44,7 @@ def reference_sweep():
 
 def test_chunked_equals_one_chunk(reference_sweep):
     chunked = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=5, progress=False)
-    _same_runs(chunked.runs, reference_sweep.runs, rtol=1e-12)
+    assert_same_runs(chunked.runs, reference_sweep.runs, rtol=1e-12)
 
 
 def test_draws_follow_the_perturbations(reference_sweep):
@@ -104,7 +94,7 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
     out = tmp_path / "sharded.npz"
     subprocess.run([sys.executable, str(script), str(out)], check=True, env=env, timeout=600)
     with np.load(out) as f:
-        _same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
+        assert_same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
 
 
 def test_plant_equal_to_model_gives_zero_error():
@@ -205,7 +195,7 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
         traces=_default_traces(sc.simulation.num_samples(sc.sample_period)),
     )  # fmt: skip
     with np.load(broken / "runs.npz") as b:
-        _same_runs(whole.runs, dict(b))
+        assert_same_runs(whole.runs, dict(b))
     assert json.loads((broken / "summary.json").read_text()) == json.loads(
         json.dumps(whole.summary)
     )

@@ -141,6 +141,28 @@ def test_interrupted_tuning_resumes_without_loss(tmp_path, all_params):
         np.testing.assert_array_equal(resumed.theta[k], whole.theta[k])
 
 
+def test_resumed_early_stopping_matches_unbroken(tmp_path, all_params):
+    # min_delta above any change: no step counts as an improvement after the first,
+    # so patience 2 stops after 3 steps; a run cut after 2 must stop at the same place
+    obj, _, _, _ = all_params
+    kw = dict(optimizer=OPT, patience=2, min_delta=1e9, progress=False)
+    whole = tune(obj, steps=6, out=tmp_path / "whole", **kw)
+    tune(obj, steps=2, out=tmp_path / "part", **kw)  # "killed" after step 2
+    resumed = tune(obj, steps=6, out=tmp_path / "part", **kw)
+    assert len(whole.history["loss"]) == 3
+    assert resumed.history["loss"] == whole.history["loss"]
+    assert resumed.best_step == whole.best_step
+
+
+def test_resuming_with_other_parameters_names_the_folder(tmp_path, all_params):
+    obj, _, _, _ = all_params
+    tune(obj, steps=1, optimizer=OPT, patience=None, out=tmp_path, progress=False)
+    fewer = dataclasses.replace(obj, tunables=obj.tunables[:1])
+    with pytest.raises(nj.ScenarioError) as info:
+        tune(fewer, steps=2, optimizer=OPT, patience=None, out=tmp_path, progress=False)
+    assert info.value.key == "out" and "state.npz" in str(info.value)
+
+
 def test_robust_batch_and_heldout_are_disjoint():
     perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
     sc, tun = resolve_tunables(scenario(3.0), ["F"])
