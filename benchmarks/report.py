@@ -136,6 +136,23 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         )
     else:
         add("gradient memory sublinear in horizon", "not measured (--quick: skipped)", None)
+    # issue #3: 10,000 paired runs of the 90 s example in under 2 minutes, memory flat in n
+    big = [r for r in res.get("sweep_n", []) if r["paired_runs"] >= 10_000 and r["t1"] == 90]
+    if big:
+        r = big[-1]
+        add(
+            "10,000 paired sweep runs of the 90 s example in < 2 min (1 device)",
+            f"{r['paired_runs']:,} paired runs in {r['wall_s']:.0f} s, compile included",
+            r["wall_s"] / r["paired_runs"] * 10_000 < 120,
+        )
+    rss = [r["peak_rss_mib"] for r in res.get("sweep_n", [])]
+    if len(rss) >= 2:
+        ns = [r["paired_runs"] for r in res["sweep_n"]]
+        add(
+            "sweep peak memory independent of n",
+            f"peak RSS {min(rss):.0f}-{max(rss):.0f} MiB for n = {min(ns):,}-{max(ns):,}",
+            max(rss) <= 1.25 * min(rss),
+        )
     return out
 
 

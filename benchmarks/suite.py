@@ -79,7 +79,7 @@ class Settings:
             batches_f32=tuple(4**i for i in range(8)), throughput_steps=1_000_000, throughput_repeats=3,
             batch_last=True, grad_t1=90.0, grad_cases=((0, 64), (64, 64), (0, None), (64, None)),
             mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(64, None), sweep_t1=90.0,
-            sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 16), run_with_build=True, nmp_xla_flops=True,
+            sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024),
         )  # fmt: skip
 
