@@ -388,7 +388,11 @@ def sweep(
     traces
         Keep this many down-sampled trace intervals of ``y`` per run (``None``: none).
     devices
-        Devices to shard chunks over (default: all of ``jax.devices()``).
+        Devices to shard chunks over (default: all of ``jax.devices()``, which after
+        ``jax.distributed.initialize()`` spans every process). With several processes,
+        each calls ``sweep`` with the same arguments; every one gets the whole result,
+        and process 0 alone writes ``out``, which must be a folder all of them can read
+        (a resumed sweep reads its finished chunks from there).
     progress
         Show a tqdm bar (runs done, runs per second, ETA).
     first_index
@@ -408,6 +412,9 @@ def sweep(
     require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
+    # several JAX processes (jax.distributed): all compute every chunk together, all
+    # gather its results; process 0 alone writes (``out`` on a filesystem all can read)
+    lead = jax.process_index() == 0
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
     chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
@@ -428,15 +435,18 @@ def sweep(
                     str(manifest),
                     "an existing sweep with other settings is in this folder; use another --out or --no-resume",
                 )
-        elif not resume:
+        elif not resume and lead:
             for f in chunk_dir.glob("chunk_*.npz"):
                 f.unlink()
-        manifest.write_text(
-            json.dumps({"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size})
-        )
+        if lead:
+            manifest.write_text(
+                json.dumps(
+                    {"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size}
+                )
+            )
 
     bar = None
-    if progress:
+    if progress and lead:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=plan.total_runs, unit="run", desc="sweep", smoothing=0.1)
@@ -460,13 +470,15 @@ def sweep(
                 continue
             idx = np.arange(start, start + chunk_size)
             idx = first_index + np.minimum(idx, R - 1)  # pad the last chunk; dropped below
+            idx = idx.astype(jnp.asarray(0).dtype)
             # the computation follows the sharding of its input across the devices
-            res = _run_chunk(sc, plan, base_key, traces, jax.device_put(jnp.asarray(idx), sharding))
-            res = {k: np.asarray(v)[: stop - start] for k, v in res.items()}
+            idx = jax.make_array_from_callback(idx.shape, sharding, lambda i, idx=idx: idx[i])
+            res = _gather(_run_chunk(sc, plan, base_key, traces, idx))
+            res = {k: v[: stop - start] for k, v in res.items()}
             res["index"] = first_index + np.arange(start, stop)
             res["variant"] = np.full(stop - start, vi)
             parts.append(res)
-            if path is not None:
+            if path is not None and lead:
                 _atomic_savez(path, **res)
             if bar is not None:
                 bar.update(stop - start)
@@ -474,9 +486,20 @@ def sweep(
         bar.close()
     runs = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     result = SweepResult(runs=runs, summary=summarize(runs, plan), plan=plan)
-    if out is not None:
+    if out is not None and lead:
         result.save(out)
     return result
+
+
+def _gather(tree: dict[str, jax.Array]) -> dict[str, np.ndarray]:
+    """A chunk's results as NumPy arrays in this process, from every process's shards."""
+    if jax.process_count() == 1:
+        return {k: np.asarray(v) for k, v in tree.items()}
+    from jax.experimental import multihost_utils
+
+    return {
+        k: np.asarray(v) for k, v in multihost_utils.process_allgather(tree, tiled=True).items()
+    }
 
 
 # -- summary ----------------------------------------------------------------------------

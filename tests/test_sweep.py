@@ -97,6 +97,47 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
         assert_same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
 
 
+MULTI_PROCESS = """
+import sys, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+port, pid, out, toml = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+jax.distributed.initialize(f"localhost:{port}", num_processes=2, process_id=pid)
+assert jax.device_count() == 2 and jax.local_device_count() == 1
+import nmp_jax as nj
+from nmp_jax._sweep import Perturbation, sweep
+perts = [Perturbation("plant.*", "uniform", relative=0.2),
+         Perturbation("command.amplitude", "uniform", low=0.5, high=2.0)]
+r = sweep(nj.loads_scenario(toml), perts, n=12, key=3, chunk_size=12, out=out, progress=False)
+np.savez(f"{out}/process_{pid}.npz", **r.runs)  # every process holds the whole result
+"""
+
+
+def test_multi_process_sweep_equals_single_process(tmp_path, reference_sweep):
+    # two JAX processes on this machine (jax.distributed, gloo collectives), one device
+    # each: the chunk is sharded across processes and gathered in both
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = str(sock.getsockname()[1])
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", MULTI_PROCESS, port, str(pid), str(tmp_path), SHORT_TOML],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        )
+        for pid in (0, 1)
+    ]  # fmt: skip
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err.decode()[-2000:]
+    for name in ("runs.npz", "process_0.npz", "process_1.npz"):
+        with np.load(tmp_path / name) as f:
+            assert_same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
+    assert len(list((tmp_path / "chunks").glob("chunk_*.npz"))) == 1  # process 0 wrote it
+
+
 def test_plant_equal_to_model_gives_zero_error():
     # Plant (27) with these coefficients is the design model (28) plus a decoupled z2.
     as_model = {
