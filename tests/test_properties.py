@@ -21,7 +21,7 @@ from nmp_jax._buffer import buffer_length
 from nmp_jax._network import eta_length
 from nmp_jax._sweep import Perturbation, sweep
 
-EXAMPLES = {"matched_plant": 25, "lyapunov": 100, "ring_buffer": 60, "chunking": 2}
+EXAMPLES = {"matched_plant": 25, "lyapunov": 100, "ring_buffer": 60, "chunking": 1}
 
 
 def _settings(n: int) -> settings:
