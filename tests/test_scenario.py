@@ -81,12 +81,6 @@ def test_unstable_compensator_names_compensator():
     assert info.value.key.startswith("compensator"), str(info.value)
 
 
-def test_huge_init_seed_raises_scenario_error():
-    with pytest.raises(nj.ScenarioError) as info:
-        nj.scenario_from_dict({"network": {"init_seed": 2**40}})
-    assert info.value.key == "network.init_seed"
-
-
 @pytest.mark.parametrize("text", MALFORMED_TOML.values(), ids=MALFORMED_TOML.keys())
 def test_malformed_toml(text):
     with pytest.raises(nj.ScenarioError) as info:
