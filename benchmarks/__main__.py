@@ -130,10 +130,13 @@ def main(argv: list[str] | None = None) -> int:
         _save(out, "gradient", res["gradient"])
     if "memory" in only and s.mem_horizons:
         mem = []
-        for ck in s.mem_checkpoints:
+        for ck, scheme in s.mem_checkpoints:
             for t1 in s.mem_horizons:
-                _log(f"gradient memory t1 = {t1:g} s, checkpoints = {ck} (fresh subprocess)")
-                mem.append(run_worker("gradient_memory", {"t1": t1, "checkpoints": ck}, x64=True))
+                _log(
+                    f"gradient memory t1 = {t1:g} s, checkpoints = {ck} {scheme} (fresh subprocess)"
+                )
+                params = {"t1": t1, "checkpoints": ck, "checkpointing": scheme}
+                mem.append(run_worker("gradient_memory", params, x64=True))
         res["memory"] = {"rows": mem}
         _save(out, "memory", res["memory"])
 

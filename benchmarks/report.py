@@ -12,6 +12,15 @@ from typing import Any
 from .baselines import PYTHON_CONTROL_CANNOT_EXPRESS
 
 
+def ck_label(row: dict[str, Any]) -> str:
+    """How a gradient row was checkpointed: ``-`` (every step stored), ``auto (blocks)``,
+    ``64 (treeverse)``. Rows from before the ``checkpointing`` option were treeverse."""
+    ck = row.get("checkpoints")
+    if ck is None:
+        return "-"
+    return f"{ck} ({row.get('checkpointing', 'treeverse')})"
+
+
 def _fmt(x: Any, digits: int = 3) -> str:
     if x is None:
         return "-"
@@ -112,14 +121,20 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     grad = res.get("gradient", {}).get("cost", {}).get("rows", [])
     if grad:
         parts = [
-            f"{_fmt(g['ratio'])}x ({'batch ' + str(g['batch']) if g['batch'] else 'single'}, ck {g['checkpoints']})"
+            f"{_fmt(g['ratio'])}x ({'batch ' + str(g['batch']) if g['batch'] else 'single'}, {ck_label(g)})"
             for g in grad
         ]
         add("gradient <= 4x forward", "; ".join(parts), all(g["ratio"] <= 4 for g in grad))
     mem = res.get("memory", {}).get("rows", [])
-    ck = sorted((m for m in mem if m.get("checkpoints") is not None), key=lambda m: m["t1"])
-    if len(ck) >= 2:
-        a, b = ck[0], ck[-1]
+    schemes: dict[str, list] = {}
+    for m in mem:
+        if m.get("checkpoints") is not None:
+            schemes.setdefault(ck_label(m), []).append(m)
+    for label, rows in schemes.items():
+        rows = sorted(rows, key=lambda m: m["t1"])
+        if len(rows) < 2:
+            continue
+        a, b = rows[0], rows[-1]
         growth = {}
         for key, get in (
             ("XLA temp", lambda m: m["xla"].get("temp_size_mib")),
@@ -130,11 +145,19 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
                 growth[key] = math.log(mb / ma) / math.log(b["t1"] / a["t1"])
         text = ", ".join(f"{k} grows as T^{v:.2f}" for k, v in growth.items())
         add(
-            f"gradient memory sublinear in horizon (checkpoints={a['checkpoints']}, {a['t1']:g} -> {b['t1']:g} s)",
+            f"gradient memory sublinear in horizon ({label}, {a['t1']:g} -> {b['t1']:g} s)",
             text or "not measured",
             all(v < 1 for v in growth.values()) if growth else None,
         )
-    else:
+        # issue #4: peak memory of the 900 s gradient at most 2x the 90 s one
+        temp = b["xla"]["temp_size_mib"] / a["xla"]["temp_size_mib"]
+        rss = b["rss_peak_mib"] / a["rss_peak_mib"]
+        add(
+            f"peak gradient memory at {b['t1']:g} s <= 2x that at {a['t1']:g} s ({label})",
+            f"peak RSS {_fmt(rss)}x; XLA temp buffers {_fmt(temp)}x",
+            rss <= 2 and temp <= 2,
+        )
+    if not schemes:
         add("gradient memory sublinear in horizon", "not measured (--quick: skipped)", None)
     # issue #3: 10,000 paired runs of the 90 s example in under 2 minutes, memory flat in n
     big = [r for r in res.get("sweep_n", []) if r["paired_runs"] >= 10_000 and r["t1"] == 90]
@@ -348,7 +371,7 @@ def markdown(res: dict[str, Any]) -> str:
         rows = []
         for r in g["cost"]["rows"]:
             rows.append([
-                "single run" if not r["batch"] else f"batch {r['batch']} robust mean", _fmt(r["checkpoints"]), f"{r['t1']:g}",
+                "single run" if not r["batch"] else f"batch {r['batch']} robust mean", ck_label(r), f"{r['t1']:g}",
                 _ms(r["forward"]["median_s"]), _ms(r["gradient"]["median_s"]), _fmt(r["ratio"]),
                 _fmt(r["forward"]["compile_s"]), _fmt(r["gradient"]["compile_s"]), _fmt(r["gradient_finite"]),
             ])  # fmt: skip
@@ -372,9 +395,9 @@ def markdown(res: dict[str, Any]) -> str:
         L.append("## Gradient memory against horizon (single run, a fresh process each)")
         L.append("")
         rows = []
-        for r in sorted(mem_rows, key=lambda r: (str(r["checkpoints"]), r["t1"])):
+        for r in sorted(mem_rows, key=lambda r: (ck_label(r), r["t1"])):
             rows.append([
-                f"{r['t1']:g}", _fmt(r["checkpoints"]), _fmt(r["xla"].get("temp_size_mib")),
+                f"{r['t1']:g}", ck_label(r), _fmt(r["xla"].get("temp_size_mib")),
                 _fmt(r["rss_peak_mib"]), _fmt(r["rss_after_compile_mib"] - r["rss_before_compile_mib"]),
                 _fmt(r["rss_peak_mib"] - r["rss_after_compile_mib"]), _fmt(r["gradient_s"]),
             ])  # fmt: skip

@@ -50,9 +50,9 @@ class Settings:
     throughput_repeats: int
     batch_last: bool  # also time the hand-written scan in the batch-last layout
     grad_t1: float
-    grad_cases: tuple[tuple[int, int | None], ...]  # (batch, checkpoints)
+    grad_cases: tuple[tuple[int, int | str | None, str], ...]  # (batch, checkpoints, scheme)
     mem_horizons: tuple[float, ...]
-    mem_checkpoints: tuple[int | None, ...]
+    mem_checkpoints: tuple[tuple[int | str | None, str], ...]  # (checkpoints, scheme)
     sweep_t1: float
     sweep_chunk: int
     sweep_chunks: int
@@ -68,7 +68,7 @@ class Settings:
                 quick=True, repeats=5, ivp_agree_t1=1.0, control_t1=5.0, control_time_t1=5.0,
                 numpy_t1=2.0,
                 ivp_t1=0.5, batches=(1024,), batches_f32=(1024,), throughput_steps=100_000, throughput_repeats=3,
-                batch_last=False, grad_t1=5.0, grad_cases=((0, None),), mem_horizons=(),
+                batch_last=False, grad_t1=5.0, grad_cases=((0, "auto", "blocks"),), mem_horizons=(),
                 mem_checkpoints=(), sweep_t1=1.0, sweep_chunk=256, sweep_chunks=3,
                 sweep_n_chunks=(2, 6), run_with_build=False, nmp_xla_flops=False, profile_batches=(),
             )  # fmt: skip
@@ -77,8 +77,9 @@ class Settings:
             numpy_t1=10.0,
             ivp_t1=5.0, batches=tuple(4**i for i in range(8)),
             batches_f32=tuple(4**i for i in range(8)), throughput_steps=1_000_000, throughput_repeats=3,
-            batch_last=True, grad_t1=90.0, grad_cases=((0, 64), (64, 64), (0, None), (64, None)),
-            mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(64, None), sweep_t1=90.0,
+            batch_last=True, grad_t1=90.0,
+            grad_cases=((0, "auto", "blocks"), (64, "auto", "blocks"), (0, None, "blocks"), (64, None, "blocks"), (0, 64, "treeverse")),
+            mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(("auto", "blocks"), (None, "blocks"), (64, "treeverse")), sweep_t1=90.0,
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024),
         )  # fmt: skip
@@ -478,8 +479,8 @@ def throughput(params: dict[str, Any]) -> dict[str, Any]:
 # -- 4. gradient cost ----------------------------------------------------------------------
 
 
-def _gradient_case(s: Settings, batch: int, ck: int | None) -> dict[str, Any]:
-    """One (batch, checkpoints) case of :func:`gradient_cost`."""
+def _gradient_case(s: Settings, batch: int, ck: int | str | None, scheme: str) -> dict[str, Any]:
+    """One (batch, checkpoints, checkpointing) case of :func:`gradient_cost`."""
     import jax
 
     from nmp_jax import _tune as T
@@ -488,7 +489,7 @@ def _gradient_case(s: Settings, batch: int, ck: int | None) -> dict[str, Any]:
     sc, tun = T.resolve_tunables(example(s.grad_t1), ["F", "G", "k"])
     obj = T.Objective(
         sc, tuple(tun), perturbations=tuple(default_perturbations(sc)) if batch else (),
-        batch=batch, checkpoints=ck,
+        batch=batch, checkpoints=ck, checkpointing=scheme,
     )  # fmt: skip
     theta = T.initial_theta(sc, tun)
     fwd = jax.jit(lambda th: obj(th))
@@ -500,7 +501,8 @@ def _gradient_case(s: Settings, batch: int, ck: int | None) -> dict[str, Any]:
     loss, g = grad(theta)
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in g.values()))
     row = {
-        "batch": batch, "checkpoints": ck, "t1": s.grad_t1, "tunables": ["F", "G", "k"],
+        "batch": batch, "checkpoints": ck, "checkpointing": scheme, "t1": s.grad_t1,
+        "tunables": ["F", "G", "k"],
         "loss": float(loss), "gradient_finite": finite,
         "forward": t["forward"].to_json(), "gradient": t["gradient"].to_json(),
         "ratio": t["gradient"].median / t["forward"].median,
@@ -513,7 +515,7 @@ def _gradient_case(s: Settings, batch: int, ck: int | None) -> dict[str, Any]:
 def gradient_cost(s: Settings) -> dict[str, Any]:
     """Time of ``value_and_grad`` of the tuning objective over the time of the objective
     alone, for a single run and a batch-64 robust (mean) loss, tuning ``F, G, k``."""
-    return {"rows": [_gradient_case(s, batch, ck) for batch, ck in s.grad_cases]}
+    return {"rows": [_gradient_case(s, *case) for case in s.grad_cases]}
 
 
 def gradient_memory(params: dict[str, Any]) -> dict[str, Any]:
@@ -524,16 +526,16 @@ def gradient_memory(params: dict[str, Any]) -> dict[str, Any]:
 
     from nmp_jax import _tune as T
 
-    t1, ck = params["t1"], params["checkpoints"]
+    t1, ck, scheme = params["t1"], params["checkpoints"], params["checkpointing"]
     sc, tun = T.resolve_tunables(example(t1), ["F", "G", "k"])
-    obj = T.Objective(sc, tuple(tun), checkpoints=ck)
+    obj = T.Objective(sc, tuple(tun), checkpoints=ck, checkpointing=scheme)
     theta = T.initial_theta(sc, tun)
     rss_before = peak_rss_mib()
     compiled = jax.jit(lambda th: T.gradient(obj, th)).lower(theta).compile()
     rss_compiled = peak_rss_mib()
     timing = time_one(lambda: block(compiled(theta)), repeats=1, warmup=1)
     return {
-        "t1": t1, "checkpoints": ck, "intervals": samples(sc),
+        "t1": t1, "checkpoints": ck, "checkpointing": scheme, "intervals": samples(sc),
         "rss_before_compile_mib": rss_before, "rss_after_compile_mib": rss_compiled,
         "rss_peak_mib": peak_rss_mib(), "xla": xla_memory(compiled),
         "gradient_s": timing.median,

@@ -45,6 +45,7 @@ class Status(enum.IntEnum):
 
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
+CHECKPOINTING = ("blocks", "treeverse")
 MAX_SAMPLES = 2**31 - 1
 
 
@@ -77,9 +78,18 @@ class SimulationConfig(eqx.Module):
         :meth:`ClosedLoop.vector_field` (the same numbers to roundoff, slower on CPU).
         Implicit solvers and adaptive steps always use ``"diffrax"``.
     checkpoints
-        ``None``: plain ``lax.scan`` (reverse mode stores every step). An integer:
-        online (treeverse) checkpointing with that many checkpoints, so reverse-mode
-        memory does not grow with the horizon; not forward-mode differentiable.
+        ``None``: plain ``lax.scan`` (reverse mode stores the carry of every step). An
+        integer: reverse mode stores that many checkpoints instead; see
+        ``checkpointing``.
+    checkpointing
+        How the ``checkpoints`` are used. ``"blocks"`` (default): the steps are split
+        into ``checkpoints`` blocks; reverse mode stores the carry at each block's start
+        and recomputes one block at a time, so each step is recomputed once (a gradient
+        costs about one forward pass more than with ``None``) and memory is
+        ``checkpoints + steps / checkpoints`` carries (least at ``sqrt(steps)``
+        checkpoints). ``"treeverse"``: online treeverse checkpointing, memory of
+        exactly ``checkpoints`` carries whatever the horizon, at the price of more
+        recomputation and bookkeeping; not forward-mode differentiable.
     """
 
     t1: float = eqx.field(default=90.0, static=True)
@@ -93,8 +103,13 @@ class SimulationConfig(eqx.Module):
     save_every: int = eqx.field(default=1, static=True)
     stepper: str = eqx.field(default="unrolled", static=True)
     checkpoints: int | None = eqx.field(default=None, static=True)
+    checkpointing: str = eqx.field(default="blocks", static=True)
 
     def __check_init__(self):
+        if self.checkpointing not in CHECKPOINTING:
+            raise ValueError(
+                f"`checkpointing` must be one of {CHECKPOINTING}, got {self.checkpointing!r}."
+            )
         if self.stepper not in ("unrolled", "diffrax"):
             raise ValueError(f"`stepper` must be 'unrolled' or 'diffrax', got {self.stepper!r}.")
         if self.solver not in SOLVERS:
@@ -292,6 +307,28 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
     return x, ok
 
 
+def _block_scan(f, init, xs, length: int | None = None, *, blocks: int):
+    """``lax.scan(f, init, xs, length)`` in ``blocks`` checkpointed blocks: reverse mode
+    keeps the carry at each block's start and recomputes the block (its steps' carries)
+    when it gets there. A last, shorter block takes the remainder."""
+    if length is None:
+        length = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    size = -(-length // blocks)  # ceil: at most `blocks` blocks
+    full, rest = divmod(length, size)
+
+    def block(c, xb):
+        return jax.lax.scan(f, c, xb, length=size)
+
+    head = jax.tree_util.tree_map(lambda a: a[: full * size].reshape(full, size, *a.shape[1:]), xs)
+    carry, ys = jax.lax.scan(jax.checkpoint(block, prevent_cse=False), init, head, length=full)
+    ys = jax.tree_util.tree_map(lambda a: a.reshape(full * size, *a.shape[2:]), ys)
+    if rest:
+        tail = jax.tree_util.tree_map(lambda a: a[full * size :], xs)
+        carry, ys_tail = jax.lax.scan(f, carry, tail, length=rest)
+        ys = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ys, ys_tail)
+    return carry, ys
+
+
 def _where(c: Array, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
 
@@ -412,6 +449,8 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
 
     if config.checkpoints is None:
         scan = jax.lax.scan
+    elif config.checkpointing == "blocks":
+        scan = functools.partial(_block_scan, blocks=config.checkpoints)
     else:
         scan = functools.partial(eqxi.scan, kind="checkpointed", checkpoints=config.checkpoints)
 

@@ -3,8 +3,9 @@
 Parameters are tuned in an unconstrained space (``theta``): positive gains through
 ``log``, matrices that must stay positive definite through a Cholesky factor. The loss
 is computed from the statistics that :func:`simulate` accumulates at every sample, so
-no trajectory is stored; reverse mode through long horizons uses online (treeverse)
-checkpointing with a fixed number of checkpoints (``SimulationConfig.checkpoints``).
+no trajectory is stored; reverse mode through long horizons stores only checkpoints of
+the carry (``SimulationConfig.checkpoints``, ``checkpointing``): by default about
+``sqrt(steps)`` block starts, each block recomputed once.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 import optax
 
 from ._scenario import Scenario, ScenarioError, build, require_int
-from ._simulate import Result, Status, simulate
+from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, make_plan, perturbed
 
 # -- losses -----------------------------------------------------------------------------
@@ -272,7 +273,12 @@ class Objective(eqx.Module):
     key
         Seed of the batch draws; training uses run indices ``0 .. batch - 1``.
     checkpoints
-        Checkpoints of the reverse-mode pass (bounded memory); ``None``: store all.
+        Checkpoints of the reverse-mode pass: ``"auto"`` (default) takes
+        ``ceil(sqrt(steps))`` blocks, the least memory the ``"blocks"`` scheme can give
+        (``2 sqrt(steps)`` carries); an integer sets the number; ``None`` stores every
+        step (fastest, memory linear in the horizon).
+    checkpointing
+        ``"blocks"`` or ``"treeverse"``: see :class:`SimulationConfig`.
     """
 
     scenario: Scenario
@@ -283,7 +289,8 @@ class Objective(eqx.Module):
     robust: Literal["mean", "cvar"] = eqx.field(default="mean", static=True)
     alpha: float = eqx.field(default=0.2, static=True)
     key: int = eqx.field(default=0, static=True)
-    checkpoints: int | None = eqx.field(default=64, static=True)
+    checkpoints: int | Literal["auto"] | None = eqx.field(default="auto", static=True)
+    checkpointing: Literal["blocks", "treeverse"] = eqx.field(default="blocks", static=True)
 
     def __check_init__(self):
         require_int("batch", self.batch, 0)
@@ -291,12 +298,20 @@ class Objective(eqx.Module):
             raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
         if not 0 < self.alpha <= 1:
             raise ScenarioError("alpha", f"must lie in (0, 1], got {self.alpha!r}")
-        require_int("checkpoints", self.checkpoints, 1, optional=True)
+        if self.checkpoints != "auto":
+            require_int("checkpoints", self.checkpoints, 1, optional=True)
+        if self.checkpointing not in CHECKPOINTING:
+            raise ScenarioError(
+                "checkpointing", f"must be one of {CHECKPOINTING}, got {self.checkpointing!r}"
+            )
 
     def _config(self):
         sim = self.scenario.simulation
         K = sim.num_samples(self.scenario.sample_period)
-        return dataclasses.replace(sim, save_every=K, checkpoints=self.checkpoints)
+        ck = math.ceil(math.sqrt(K)) if self.checkpoints == "auto" else self.checkpoints
+        return dataclasses.replace(
+            sim, save_every=K, checkpoints=ck, checkpointing=self.checkpointing
+        )
 
     def run_loss(self, scenario: Scenario) -> jax.Array:
         r = simulate(build(scenario, checks=False), self._config())
@@ -305,14 +320,19 @@ class Objective(eqx.Module):
         )
 
     def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
-        sc = apply_theta(self.scenario, self.tunables, theta)
         if not self.batch:
-            return self.run_loss(sc)
+            return self.run_loss(apply_theta(self.scenario, self.tunables, theta))
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         key = jax.random.PRNGKey(self.key)
-        losses = jax.vmap(lambda i: self.run_loss(perturbed(sc, plan, i, key)[0]))(
-            jnp.arange(self.batch)
-        )
+
+        def one(i, th):
+            sc = apply_theta(self.scenario, self.tunables, th)
+            return self.run_loss(perturbed(sc, plan, i, key)[0])
+
+        # theta is given a batch axis, so that reverse mode sums its cotangent over the
+        # batch once, after the scan, rather than at every step inside it
+        b = lambda a: jnp.broadcast_to(a, (self.batch, *jnp.shape(a)))
+        losses = jax.vmap(one)(jnp.arange(self.batch), jax.tree_util.tree_map(b, theta))
         return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
 
 
@@ -341,13 +361,16 @@ def gradient(
     mode: Literal["reverse", "forward"] = "reverse",
 ):
     """``(loss, d loss / d theta)``, jit-compiled. ``forward`` mode (for a handful of
-    parameters) needs ``checkpoints = None`` (the checkpointed scan has no
-    forward-mode rule)."""
+    parameters; its memory does not grow with the horizon) ignores the checkpoints,
+    except that treeverse checkpointing has no forward-mode rule."""
     if mode == "reverse":
         return _reverse(objective, theta)
-    if objective.checkpoints is not None:
-        raise ValueError("forward mode needs `checkpoints=None` in the Objective")
-    return _forward(objective, theta)
+    if objective.checkpoints is not None and objective.checkpointing == "treeverse":
+        raise ValueError(
+            "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
+            "Objective (treeverse has no forward-mode rule)"
+        )
+    return _forward(dataclasses.replace(objective, checkpoints=None), theta)
 
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:

@@ -143,6 +143,18 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+def _checkpoints_arg(text: str) -> int | str | None:
+    """``--checkpoints``: ``auto``, ``none`` or an integer (checked by the Objective)."""
+    if text.lower() in ("auto", "none"):
+        return None if text.lower() == "none" else "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"must be auto, none or an integer, got {text!r}"
+        ) from None
+
+
 def _default_traces(K: int, most: int = 100) -> int:
     """The largest divisor of the sample count K not above ``most``."""
     return max(d for d in range(1, most + 1) if K % d == 0)
@@ -355,7 +367,13 @@ def make_parser() -> argparse.ArgumentParser:
     t.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (in theta)")
     t.add_argument("--patience", type=int, default=10, help="early stopping patience")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--checkpoints", type=int, default=64, help="reverse-mode checkpoints")
+    t.add_argument(
+        "--checkpoints",
+        type=_checkpoints_arg,
+        default="auto",
+        help="reverse-mode checkpoints: auto (sqrt of the steps, as blocks), a number, "
+        "or none (store every step)",
+    )
     t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
     t.add_argument(
         "--sensitivity",

@@ -90,13 +90,42 @@ def test_adaptation_matters_on_the_gradient_horizon(all_params):
 
 
 def test_forward_and_reverse_mode_agree(all_params):
-    obj, theta, l_rev, g_rev = all_params  # reverse mode, checkpointed (16)
-    l_fwd, g_fwd = gradient(dataclasses.replace(obj, checkpoints=None), theta, mode="forward")
+    obj, theta, l_rev, g_rev = all_params  # reverse mode, 16 checkpointed blocks
+    l_fwd, g_fwd = gradient(obj, theta, mode="forward")
     np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
     for k in g_rev:
         np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-8, atol=1e-12)
-    with pytest.raises(ValueError, match="checkpoints=None"):
-        gradient(obj, theta, mode="forward")
+    with pytest.raises(ValueError, match="treeverse"):
+        gradient(dataclasses.replace(obj, checkpointing="treeverse"), theta, mode="forward")
+
+
+def _fgk(t1):
+    sc, tun = resolve_tunables(scenario(t1), ["F", "G", "k"])
+    return sc, tuple(tun), initial_theta(sc, tun)
+
+
+def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
+    # 300 sample steps: 7 blocks (6 of 43 steps, one of 42), "auto" (18 blocks),
+    # treeverse with 7 checkpoints, all against plain reverse mode; then XLA's
+    # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
+    # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
+    # carries, 3x (the rest of the temporaries does not grow)
+    def compiled(t1, checkpoints, checkpointing="blocks"):
+        sc, tun, theta = _fgk(t1)
+        obj = Objective(sc, tun, WEIGHTS, checkpoints=checkpoints, checkpointing=checkpointing)
+        return jax.jit(lambda th: gradient(obj, th)).lower(theta).compile(), theta
+
+    plain, theta = compiled(3.0, None)
+    loss0, g0 = plain(theta)
+    auto = compiled(3.0, "auto")[0]
+    for c in (compiled(3.0, 7)[0], auto, compiled(3.0, 7, "treeverse")[0]):
+        loss, g = c(theta)
+        np.testing.assert_allclose(float(loss), float(loss0), rtol=1e-13)
+        for k in g:
+            np.testing.assert_allclose(g[k], g0[k], rtol=1e-10, atol=1e-15)
+    temp = lambda c: c.memory_analysis().temp_size_in_bytes
+    assert 8.0 < temp(compiled(27.0, None)[0]) / temp(plain) < 9.5
+    assert temp(compiled(27.0, "auto")[0]) / temp(auto) < 3.2
 
 
 def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
