@@ -494,9 +494,10 @@ def _gradient_case(s: Settings, batch: int, ck: int | str | None, scheme: str) -
     theta = T.initial_theta(sc, tun)
     fwd = jax.jit(lambda th: obj(th))
     grad = jax.jit(lambda th: T.gradient(obj, th))
+    # the forward pass is short and the machine shared: as many repeats as elsewhere
     t = time_interleaved(
         {"forward": lambda: block(fwd(theta)), "gradient": lambda: block(grad(theta))},
-        repeats=max(3, s.repeats // 2),
+        repeats=s.repeats,
     )
     loss, g = grad(theta)
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in g.values()))
