@@ -13,6 +13,11 @@ Two rewrites of :meth:`ClosedLoop.vector_field`, exact in exact arithmetic:
   methods commute with this linear change of coordinates, so the steps are the same.
 
 The plant, the disturbance and the network's sigmoid stay the modules' own functions.
+The state is packed in one vector per stage (and ``[plant; lin; M]`` plus ``N``
+between intervals) and unpacked by one ``split``: the stage combinations, the freeze of
+a dead run and the divergence check are then one operation each, and in reverse mode the
+unpacking transposes to one concatenation rather than a padded cotangent per part
+(measured: about 20 % off a single run, 40 % off its gradient, on CPU).
 """
 
 from __future__ import annotations
@@ -28,24 +33,20 @@ from ._closed_loop import ClosedLoop, Held, LoopState
 
 
 class FastState(eqx.Module):
-    """The continuous state between sample intervals: ``lin`` stacks the controller,
-    reference, observer and compensator states (``LoopState`` order)."""
+    """The continuous state between sample intervals: ``x = [plant; lin; M]`` in one
+    vector (``lin`` stacks the controller, reference, observer and compensator states in
+    ``LoopState`` order), and ``N``. One vector, so that the stage combinations and the
+    freeze of a dead run are one operation each rather than one per part."""
 
-    plant: Array
-    lin: Array
-    M: Array
+    x: Array
     N: Array
 
 
 class StageState(eqx.Module):
-    """The state within one interval: ``M = [m0; m]``, ``N = alpha N_k + eta_k beta^T``."""
+    """The state within one interval, ``z = [plant; lin; m0; m; alpha; beta]`` (so
+    ``z[:n_x]`` is ``FastState.x``), with ``N = alpha N_k + eta_k beta^T``."""
 
-    plant: Array
-    lin: Array
-    m0: Array
-    m: Array
-    alpha: Array
-    beta: Array
+    z: Array
 
 
 class Interval(NamedTuple):
@@ -70,63 +71,72 @@ class LoweredLoop(eqx.Module):
 
     loop: ClosedLoop
     WT: Array  # W^T, where [lin'; u; y_ref; r] = W [lin; y_meas; yc; u_nn]
-    sizes: tuple[int, int, int, int] = eqx.field(static=True)  # controller .. compensator
+    sizes: tuple[int, ...] = eqx.field(static=True)  # plant, controller .. compensator, M
 
     @property
     def n_lin(self) -> int:
+        return sum(self.sizes[1:5])
+
+    @property
+    def n_x(self) -> int:
         return sum(self.sizes)
 
-    def to_fast(self, x: LoopState) -> FastState:
-        lin = jnp.concatenate([x.controller, x.reference, x.E_hat, x.compensator])
-        return FastState(x.plant, lin, x.M, x.N)
-
-    def to_loop_state(self, x: FastState) -> LoopState:
+    def _bounds(self) -> list[int]:
         i = [0]
         for n in self.sizes:
             i.append(i[-1] + n)
-        xc, xl, e_hat, xdc = (x.lin[a:b] for a, b in zip(i[:-1], i[1:], strict=True))
-        return LoopState(x.plant, xc, xl, e_hat, xdc, x.M, x.N)
+        return i
+
+    def to_fast(self, x: LoopState) -> FastState:
+        parts = (x.plant, x.controller, x.reference, x.E_hat, x.compensator, x.M)
+        return FastState(jnp.concatenate(parts), x.N)
+
+    def to_loop_state(self, x: FastState) -> LoopState:
+        return LoopState(*jnp.split(x.x, self._bounds()[1:-1]), x.N)
 
     def start(self, x: FastState, held: Held) -> tuple[StageState, Interval]:
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
         eta = held.eta
         v0 = x.N.T @ eta
-        one = jnp.ones((), x.N.dtype)
-        s = StageState(x.plant, x.lin, x.M[0], x.M[1:], one, jnp.zeros_like(v0))
-        return s, Interval(held, v0, eta @ eta)
+        z = jnp.concatenate([x.x, jnp.ones(1, x.x.dtype), jnp.zeros_like(v0)])
+        return StageState(z), Interval(held, v0, eta @ eta)
 
     def finish(self, s: StageState, N0: Array, c: Interval) -> FastState:
         """Back to ``N`` at the end of the interval."""
-        N = s.alpha * N0 + jnp.outer(c.held.eta, s.beta)
-        M = jnp.concatenate([jnp.reshape(s.m0, (1,)), s.m])
-        return FastState(s.plant, s.lin, M, N)
+        x, alpha, beta = jnp.split(s.z, [self.n_x, self.n_x + 1])
+        return FastState(x, alpha[0] * N0 + jnp.outer(c.held.eta, beta))
 
     def rates(self, t: Array, s: StageState, c: Interval) -> tuple[StageState, StageSignals]:
         """The right-hand side in the interval's coordinates, and the signals at ``t``."""
         loop, net, n = self.loop, self.loop.network, self.n_lin
+        z, np_, nx = s.z, self.sizes[0], self.n_x
+        # one split, whose transpose is one concatenation (slices would transpose to
+        # a padded full-length cotangent each)
+        plant, lin, m0, m, alpha, beta = jnp.split(z, [np_, np_ + n, np_ + n + 1, nx, nx + 1])
+        m0, alpha = m0[0], alpha[0]
         yc = loop.command(t)
-        y = loop.plant.output(s.plant)
+        y = loop.plant.output(plant)
         y_meas = y + c.held.y_noise
         if loop.network_enabled:
-            v = s.alpha * c.v0 + c.eta2 * s.beta  # N^T eta
-            u_nn = net.output_of(s.m0, s.m, v)  # (16)
+            v = alpha * c.v0 + c.eta2 * beta  # N^T eta
+            u_nn = net.output_of(m0, m, v)  # (16)
         else:
             u_nn = jnp.zeros_like(y)
         # w^T W^T, not W w: the batch axis of vmap stays first
-        w = jnp.concatenate([s.lin, jnp.stack([y_meas, yc.astype(y.dtype), u_nn])])
+        w = jnp.concatenate([lin, jnp.stack([y_meas, yc.astype(y.dtype), u_nn])])
         out = w @ self.WT
-        lin_dot, u, y_ref, r = out[:n], out[n], out[n + 1], out[n + 2]
+        lin_dot, u, y_ref, r = jnp.split(out, [n, n + 1, n + 2])
+        u, y_ref, r = u[0], y_ref[0], r[0]
         u_plant = loop.disturbance.plant_input(t, u)
-        plant_dot = loop.disturbance.active_plant(t, loop.plant).vector_field(s.plant, u_plant)
+        plant_dot = loop.disturbance.active_plant(t, loop.plant).vector_field(plant, u_plant)
         if loop.network_enabled:
-            m0_dot, m_dot, g = net.rates_of(s.m0, s.m, v, r)  # (22)
-            alpha_dot = -net.G * net.k * s.alpha
-            beta_dot = -net.G * (r * g + net.k * s.beta)
+            m0_dot, m_dot, g = net.rates_of(m0, m, v, r)  # (22)
+            alpha_dot = -net.G * net.k * alpha
+            beta_dot = -net.G * (r * g + net.k * beta)
+            rest = [jnp.reshape(m0_dot, (1,)), m_dot, jnp.reshape(alpha_dot, (1,)), beta_dot]
         else:
-            m0_dot, m_dot, alpha_dot, beta_dot = (
-                jnp.zeros_like(a) for a in (s.m0, s.m, s.alpha, s.beta)
-            )
-        rates = StageState(plant_dot, lin_dot, m0_dot, m_dot, alpha_dot, beta_dot)
+            rest = [jnp.zeros(z.shape[0] - np_ - n, z.dtype)]
+        rates = StageState(jnp.concatenate([plant_dot, lin_dot, *rest]))
         return rates, StageSignals(y, y_ref, u, u_nn)
 
 
@@ -134,13 +144,13 @@ def lower(loop: ClosedLoop) -> LoweredLoop:
     """``W``: the Jacobian of the (linear) :meth:`ClosedLoop.linear_part`, with the row
     ``(P bbar)^T`` of ``r`` in (22)."""
     x = loop.initial_state()
-    sizes = tuple(a.shape[0] for a in (x.controller, x.reference, x.E_hat, x.compensator))
-    n = sum(sizes)
+    lin_sizes = tuple(a.shape[0] for a in (x.controller, x.reference, x.E_hat, x.compensator))
+    n = sum(lin_sizes)
     Pb = loop.P @ loop.observer.bbar
 
     def f(w):
         i = [0]
-        for m in sizes:
+        for m in lin_sizes:
             i.append(i[-1] + m)
         xc, xl, e_hat, xdc = (w[a:b] for a, b in zip(i[:-1], i[1:], strict=True))
         lp = loop.linear_part(xc, xl, e_hat, xdc, w[n], w[n + 1], w[n + 2])
@@ -148,4 +158,4 @@ def lower(loop: ClosedLoop) -> LoweredLoop:
         return jnp.concatenate([*rates, jnp.stack([lp.u, lp.y_ref, e_hat @ Pb])])
 
     W = jax.jacfwd(f)(jnp.zeros(n + 3, x.plant.dtype))
-    return LoweredLoop(loop, W.T, sizes)
+    return LoweredLoop(loop, W.T, (x.plant.shape[0], *lin_sizes, x.M.shape[0]))

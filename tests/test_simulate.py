@@ -422,7 +422,8 @@ def test_lowered_rates_match_vector_field(case):
             jnp.asarray(rng.normal(size=x.M[1:].shape)),
         )
         s0, c = low.start(low.to_fast(x), held)
-        st = StageState(s0.plant, s0.lin, s0.m0, s0.m, alpha, beta)
+        n = low.n_x  # z = [plant; lin; M; alpha; beta]
+        st = StageState(s0.z.at[n].set(alpha).at[n + 1 :].set(beta))
         N = alpha * x.N + jnp.outer(eta, beta)
         xN = eqx.tree_at(lambda q: q.N, x, N)
         want = loop.vector_field(t, xN, held)
@@ -430,10 +431,8 @@ def test_lowered_rates_match_vector_field(case):
         got, gsig = low.rates(t, st, c)
         wfast = low.to_fast(want)
         pairs = [
-            ("plant", got.plant, wfast.plant),
-            ("lin", got.lin, wfast.lin),
-            ("M", jnp.concatenate([got.m0[None], got.m]), want.M),
-            ("N", got.alpha * x.N + jnp.outer(eta, got.beta), want.N),
+            ("plant, lin, M", got.z[:n], wfast.x),
+            ("N", got.z[n] * x.N + jnp.outer(eta, got.z[n + 1 :]), want.N),
             ("y", gsig.y, sig.y),
             ("y_ref", gsig.y_ref, sig.y_ref),
             ("u", gsig.u, sig.u),
