@@ -485,7 +485,7 @@ def markdown(res: dict[str, Any]) -> str:
             f"One simulated step (state of {h['state_size']} numbers): {h['per_step']:,} flops counted by hand "
             f"({h['per_rhs']:,} per right-hand side x 4, RK4 combinations, sample-instant signals, divergence check; "
             f"{h['exp_per_step']} exp); XLA's cost analysis of the compiled step: {_fmt(xs['flops'])} (scan), "
-            f"{_fmt(xn.get('flops'))} (nmp_jax; full run only) flops, {_fmt(xs.get('transcendentals'))} transcendentals (XLA counts every "
+            f"{_fmt(xn.get('flops'))} (nmp_jax's lowered interval; full run only) flops, {_fmt(xs.get('transcendentals'))} transcendentals (XLA counts every "
             "elementwise op, selects and compares included, and work duplicated into several fusions)."
         )
         L.append("")

@@ -584,13 +584,12 @@ def sweep_rate(params: dict[str, Any]) -> dict[str, Any]:
 
 def flops(s: Settings) -> dict[str, Any]:
     """FLOPs of one simulated step: by hand, and as XLA's cost analysis counts them in
-    the compiled programs (the hand-written scan's one interval; nmp_jax's per-step cost
-    as ``simulate``'s cost at ``K = 2`` minus ``K = 1`` samples, since XLA counts a
-    while loop's body once whatever its trip count)."""
+    the compiled programs: the hand-written scan's one interval, and nmp_jax's one
+    interval of the lowered loop (the RK4 step with its signals and ``u(t_k+1^-)``,
+    compiled alone: XLA counts a while loop's body once whatever its trip count, so
+    differences of whole ``simulate`` programs do not isolate a step)."""
     import jax
     import jax.numpy as jnp
-
-    import nmp_jax as nj
 
     sc = example()
     loop = built(sc)
@@ -606,16 +605,15 @@ def flops(s: Settings) -> dict[str, Any]:
     out["xla_lax_scan_rhs"] = xla_cost(rhs.lower(p, p.x0, jnp.ones(d.n_eta)).compile())
     if not s.nmp_xla_flops:
         return out
-    costs = []
-    for K in (1, 2):
-        cfg = nj.SimulationConfig(t1=K * sc.sample_period, save_every=K)
-        costs.append(
-            xla_cost(jax.jit(lambda lp, cfg=cfg: nj.simulate(lp, cfg)).lower(loop).compile())
-        )
-    out["xla_nmp_jax_step"] = {
-        k: (costs[1][k] - costs[0][k])
-        if costs[0][k] is not None and costs[1][k] is not None
-        else None
-        for k in costs[0]
-    }
+    from nmp_jax._simulate import _lowered_path
+    from nmp_jax._solvers import tableau_of
+
+    x0, to_state, advance = _lowered_path(loop, sc.simulation, tableau_of("rk4"))
+    _, held = loop.sample(jnp.asarray(0), loop.initial_buffer(), to_state(x0), jnp.zeros(()))
+
+    def interval(x, held):
+        x_new, _, signals, u_end = advance(jnp.asarray(0.3), x, held)
+        return x_new, signals, u_end(jnp.asarray(True))
+
+    out["xla_nmp_jax_step"] = xla_cost(jax.jit(interval).lower(x0, held).compile())
     return out
