@@ -77,13 +77,17 @@ def test_fault_at_zero_equals_the_changed_plant_and_later_fault_splits_in_time()
     at0 = nj.run(
         dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=0.0))
     )
-    np.testing.assert_array_equal(np.asarray(at0.y), np.asarray(changed.y))
+    # two compiled programs (the fault selects the coefficients at every stage): the
+    # same trajectory to roundoff, not bit for bit
+    np.testing.assert_allclose(np.asarray(at0.y), np.asarray(changed.y), rtol=0, atol=1e-12)
     nominal = nj.run(sc)
     later = nj.run(
         dataclasses.replace(sc, fault=nj.FaultConfig(coefficient="z1_z1", value=1.1, time=6.0))
     )
     t = np.asarray(later.t)
-    np.testing.assert_array_equal(np.asarray(later.y)[t < 6.0], np.asarray(nominal.y)[t < 6.0])
+    np.testing.assert_allclose(
+        np.asarray(later.y)[t < 6.0], np.asarray(nominal.y)[t < 6.0], rtol=0, atol=1e-12
+    )
     assert np.max(np.abs(np.asarray(later.y)[t > 7.0] - np.asarray(nominal.y)[t > 7.0])) > 1e-4
     # Delta1 / Delta2 follow the plant in force: Delta2 = 0.1 z1 z2^2 + (z1_z1 - 1) z1 - 0.3 xi
     assert np.all(np.isfinite(np.asarray(later.delta2)))
