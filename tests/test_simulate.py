@@ -495,3 +495,26 @@ def test_lowered_path_gradient_matches_flat_path_and_finite_differences():
     fd = central_fd_richardson(lambda q: float(f(jnp.asarray(q))), q0, 1e-3 * q0)
     np.testing.assert_allclose(np.asarray(g_fast), fd, rtol=1e-5)
     assert np.all(np.abs(fd) > 0)
+
+
+def test_block_checkpointing_with_recorded_samples_equals_the_plain_scan():
+    """Blocks over both scans of ``simulate``: 30 recorded blocks (6 checkpointed blocks
+    of 5, xs reshaped) each holding 9 unrecorded steps (4 blocks of 2 and a remainder of
+    1). The trajectory and a gradient through it equal the plain scan's."""
+    loop = build_jit(paper_scenario())
+    runs, grads = [], []
+    for ck in (None, 7):
+        cfg = nj.SimulationConfig(t1=3.0, save_every=10, checkpoints=ck)
+        runs.append(nj.simulate(loop, cfg))
+
+        def loss(F, cfg=cfg):
+            r = nj.simulate(eqx.tree_at(lambda lp: lp.network.F, loop, F), cfg)
+            return jnp.sum(r.y**2) + jnp.sum(r.E**2)
+
+        grads.append(float(jax.grad(loss)(loop.network.F)))
+    for name in nj.Result.ARRAYS:
+        np.testing.assert_allclose(
+            getattr(runs[1], name), getattr(runs[0], name), rtol=1e-12, atol=1e-14, err_msg=name
+        )
+    assert grads[0] != 0.0
+    np.testing.assert_allclose(grads[1], grads[0], rtol=1e-12)
