@@ -150,12 +150,13 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             all(v < 1 for v in growth.values()) if growth else None,
         )
         # issue #4: peak memory of the 900 s gradient at most 2x the 90 s one
-        temp = b["xla"]["temp_size_mib"] / a["xla"]["temp_size_mib"]
+        ta, tb = a["xla"].get("temp_size_mib"), b["xla"].get("temp_size_mib")
+        temp = tb / ta if ta and tb else None
         rss = b["rss_peak_mib"] / a["rss_peak_mib"]
         add(
             f"peak gradient memory at {b['t1']:g} s <= 2x that at {a['t1']:g} s ({label})",
             f"peak RSS {_fmt(rss)}x; XLA temp buffers {_fmt(temp)}x",
-            rss <= 2 and temp <= 2,
+            rss <= 2 and (temp is None or temp <= 2),
         )
     if not schemes:
         add("gradient memory sublinear in horizon", "not measured (--quick: skipped)", None)

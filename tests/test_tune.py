@@ -105,7 +105,8 @@ def _fgk(t1):
 
 
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
-    # 300 sample steps: 7 blocks (6 of 43 steps, one of 42), "auto" (18 blocks),
+    # 300 samples, the last 299 steps in the inner scan: 7 blocks (6 of 43 steps, one
+    # of 41), "auto" (18 blocks),
     # treeverse with 7 checkpoints, all against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
