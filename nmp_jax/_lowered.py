@@ -27,6 +27,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, Held, LoopState
@@ -81,18 +82,12 @@ class LoweredLoop(eqx.Module):
     def n_x(self) -> int:
         return sum(self.sizes)
 
-    def _bounds(self) -> list[int]:
-        i = [0]
-        for n in self.sizes:
-            i.append(i[-1] + n)
-        return i
-
     def to_fast(self, x: LoopState) -> FastState:
         parts = (x.plant, x.controller, x.reference, x.E_hat, x.compensator, x.M)
         return FastState(jnp.concatenate(parts), x.N)
 
     def to_loop_state(self, x: FastState) -> LoopState:
-        return LoopState(*jnp.split(x.x, self._bounds()[1:-1]), x.N)
+        return LoopState(*jnp.split(x.x, np.cumsum(self.sizes)[:-1]), x.N)
 
     def start(self, x: FastState, held: Held) -> tuple[StageState, Interval]:
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
@@ -149,10 +144,7 @@ def lower(loop: ClosedLoop) -> LoweredLoop:
     Pb = loop.P @ loop.observer.bbar
 
     def f(w):
-        i = [0]
-        for m in lin_sizes:
-            i.append(i[-1] + m)
-        xc, xl, e_hat, xdc = (w[a:b] for a, b in zip(i[:-1], i[1:], strict=True))
+        xc, xl, e_hat, xdc = jnp.split(w[:n], np.cumsum(lin_sizes)[:-1])
         lp = loop.linear_part(xc, xl, e_hat, xdc, w[n], w[n + 1], w[n + 2])
         rates = (lp.controller_dot, lp.reference_dot, lp.E_hat_dot, lp.compensator_dot)
         return jnp.concatenate([*rates, jnp.stack([lp.u, lp.y_ref, e_hat @ Pb])])

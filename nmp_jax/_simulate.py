@@ -45,8 +45,9 @@ class Status(enum.IntEnum):
 
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
-CHECKPOINTING = ("blocks", "treeverse")
 MAX_SAMPLES = 2**31 - 1
+#: checkpointing schemes of :class:`SimulationConfig`
+CHECKPOINTING = ("blocks", "treeverse")
 
 
 class SimulationConfig(eqx.Module):
