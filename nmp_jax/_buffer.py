@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
@@ -34,7 +35,9 @@ class RingBuffer(eqx.Module):
     def push(self, sample: Array) -> RingBuffer:
         """Write one sample (shape ``(channels,)``) as the newest entry."""
         head = (self.head + 1) % self.length
-        return RingBuffer(self.values.at[head].set(sample), head)
+        # a dynamic_update_slice: head is in range, so no scatter bounds check
+        values = jax.lax.dynamic_update_index_in_dim(self.values, sample, head, 0)
+        return RingBuffer(values, head)
 
     def taps(self, channel: int, count: int, stride: int) -> Array:
         """``[v(t), v(t - d), ..., v(t - (count-1) d)]`` of one channel, ``d = stride Ts``."""

@@ -2,7 +2,8 @@
 
 Errors in the input (and unreadable or unwritable paths) are printed as one line naming
 the key or path, with exit status 2; an unexpected error is one line with exit status 1
-(``NMP_JAX_TRACEBACK=1`` shows its traceback). Never a traceback by default.
+(``NMP_JAX_TRACEBACK=1`` shows its traceback). Never a traceback by default. A
+``simulate`` run that diverges writes its arrays and exits with status 3.
 """
 
 from __future__ import annotations
@@ -18,6 +19,38 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+#: exit status of ``simulate`` when the run diverged or its solver failed
+EXIT_NOT_FINISHED = 3
+
+
+def _set_cpu_threads(threads: int | None) -> None:
+    """Size XLA:CPU's intra-op thread pool (``PJRT_NPROC``) before JAX creates its CPU
+    client. ``None``: keep ``PJRT_NPROC`` / ``NPROC`` if set, else 1. 0: XLA's default
+    (one thread per core). The loop's kernels are small: the thunk executor's hand-offs
+    between pool threads cost more than they gain (README, "XLA:CPU's thread pool")."""
+    try:  # a private helper of JAX's; without it, assume JAX has not started
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:
+        backends_are_initialized = lambda: False  # noqa: E731
+
+    explicit = threads is not None
+    if not explicit:
+        if "PJRT_NPROC" in os.environ or "NPROC" in os.environ:
+            return
+        threads = 1
+    if backends_are_initialized():
+        # called in a process that already computed (a notebook, a test): too late
+        if explicit:
+            print(
+                "nmp-jax: note: --cpu-threads has no effect once JAX has started", file=sys.stderr
+            )
+        return
+    if threads == 0:
+        os.environ.pop("PJRT_NPROC", None)
+        os.environ.pop("NPROC", None)
+    else:
+        os.environ["PJRT_NPROC"] = str(threads)
 
 
 def _enable_x64() -> None:
@@ -59,6 +92,9 @@ def cmd_simulate(args) -> int:
     np.savez(out, **result.to_numpy())
     print(_describe("run", result))
     print(f"wrote {out}")
+    if result.status_name != "finished":
+        print(f"nmp-jax: the run did not finish ({result.status_name})", file=sys.stderr)
+        return EXIT_NOT_FINISHED
     return 0
 
 
@@ -312,11 +348,30 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def _cpu_threads_arg(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return n
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nmp-jax",
         description="Adaptive output-feedback control of non-minimum-phase plants "
         "(Hovakimyan, Yang & Calise, CDC 2002), simulated in JAX.",
+    )
+    p.add_argument(
+        "--cpu-threads",
+        type=_cpu_threads_arg,
+        default=None,
+        metavar="N",
+        help="threads of XLA:CPU's intra-op pool (PJRT_NPROC; 0: one per core, XLA's "
+        "default). Default: PJRT_NPROC if set, else 1, measured faster for this loop's "
+        "small kernels. No effect on a GPU's kernels",
     )
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate one scenario and write its arrays")
@@ -393,6 +448,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
+    _set_cpu_threads(args.cpu_threads)
     _enable_x64()
     from nmp_jax import ScenarioError
 

@@ -113,6 +113,8 @@ CLI_BAD_ARGS = [
     ("not-a-number", ["sweep", "--config", "{cfg}", "--n", "many", "--out", "{tmp}/s"], "--n"),
     ("tune-weight-nan", ["tune", "--config", "{cfg}", "--params", "F", "--w-ise", "nan", "--out", "{tmp}/t"], "weights.ise"),
     ("sweep-file-bad-seed", ["sweep", "--config", "{cfg}", "--sweep", "{seed}", "--out", "{tmp}/s"], "sweep.seed"),
+    ("cpu-threads-negative", ["--cpu-threads", "-1", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
+    ("cpu-threads-text", ["--cpu-threads", "all", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
 ]  # fmt: skip
 
 
@@ -161,6 +163,41 @@ def test_cli_subprocess_exit_status_and_no_traceback(tmp_path):
         _one_clean_line(proc.stderr)
         == "nmp-jax: error: network.F: adaptation gain must be > 0, got -1.0"
     )
+
+
+_POOL = """
+import os, sys
+import jax.numpy as jnp
+from nmp_jax import cli
+if sys.argv[2] == "started":
+    jnp.zeros(1).block_until_ready()
+cli._set_cpu_threads(None if sys.argv[1] == "default" else int(sys.argv[1]))
+print(os.environ.get("PJRT_NPROC", "unset"))
+"""
+
+
+@pytest.mark.parametrize(
+    "arg,preset,started,expected",
+    [
+        ("default", None, "fresh", "1"),  # the command line's default: one pool thread
+        ("default", "4", "fresh", "4"),  # the user's own PJRT_NPROC wins
+        ("3", "4", "fresh", "3"),  # an explicit --cpu-threads wins over it
+        ("0", "4", "fresh", "unset"),  # 0: XLA's default pool
+        ("2", None, "started", "unset"),  # too late once JAX has computed: unchanged
+    ],
+)
+def test_cli_cpu_threads_sets_the_pool_before_jax_starts(arg, preset, started, expected):
+    env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "NPROC")}
+    if preset is not None:
+        env["PJRT_NPROC"] = preset
+    proc = subprocess.run(
+        [sys.executable, "-c", _POOL, arg, started],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [expected]
+    if started == "started":
+        assert "no effect once JAX has started" in proc.stderr
 
 
 # -- 2. the scenario parser, fuzzed ------------------------------------------------------
@@ -419,9 +456,12 @@ def test_stiff_plant_adaptive_explicit_and_implicit_agree(stiff_runs):
 def test_cli_reports_a_diverged_run_as_diverged(stiff_runs, tmp_path, capsys):
     cfg, out = tmp_path / "stiff.toml", tmp_path / "run.npz"
     cfg.write_text(to_toml(STIFF))
-    assert cli.main(["simulate", "--config", str(cfg), "--out", str(out)]) == 0
+    # the arrays are written, and the exit status says the run did not finish
+    assert cli.main(["simulate", "--config", str(cfg), "--out", str(out)]) == cli.EXIT_NOT_FINISHED
     expected = float(stiff_runs["rk4"].t_diverged)
-    assert f"run: diverged at t = {expected:.3f} s" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert f"run: diverged at t = {expected:.3f} s" in captured.out
+    assert "did not finish (diverged)" in _one_clean_line(captured.err)
     with np.load(out) as f:
         assert str(f["status"]) == "diverged" and float(f["t_diverged"]) == expected
 
