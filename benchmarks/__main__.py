@@ -18,7 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-SECTIONS = ("agreement", "latency", "flops", "throughput", "gradient", "memory", "sweep", "profile")
+SECTIONS = (
+    "agreement", "latency", "flops", "throughput", "gradient", "memory", "sweep", "pool", "profile",
+)  # fmt: skip
 
 
 def _log(msg: str) -> None:
@@ -161,6 +163,26 @@ def main(argv: list[str] | None = None) -> int:
             res["sweep_n"].append(run_worker("sweep", p, x64=True))
         _save(out, "sweep_n", res["sweep_n"])
 
+    if "pool" in only:
+        # XLA:CPU's intra-op pool is sized when JAX starts: one fresh process per setting,
+        # alternating, so that both see the same machine load
+        params = {
+            "quick": args.quick,
+            "batches": list(s.pool_batches),
+            "grad_cases": [list(c) for c in s.pool_grad_cases],
+        }
+        settings = {
+            "default": {"PJRT_NPROC": None, "NPROC": None},
+            "one_thread": {"PJRT_NPROC": "1", "NPROC": None},
+        }
+        runs: dict[str, list] = {k: [] for k in settings}
+        for rep in range(s.pool_repeats):
+            for name, env in settings.items():
+                _log(f"thread pool comparison: {name} (subprocess {rep + 1}/{s.pool_repeats})")
+                runs[name].append(run_worker("pool", params, x64=True, env=env))
+        res["pool"] = {"runs": runs, "cpu_count": os.cpu_count()}
+        _save(out, "pool", res["pool"])
+
     if "profile" in only and s.profile_batches:
         from .profile import profile_paths
 
@@ -197,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
 
 _SAVED = (
     "agreement", "latency", "flops", "throughput_float64", "throughput_float32", "gradient",
-    "memory", "sweep", "sweep_n", "profile",
+    "memory", "sweep", "sweep_n", "pool", "profile",
 )  # fmt: skip
 
 

@@ -119,13 +119,13 @@ def run_worker(
     params: dict[str, Any],
     *,
     x64: bool,
-    env: dict[str, str] | None = None,
+    env: dict[str, str | None] | None = None,
     timeout: float = 3600,
 ) -> dict[str, Any]:
     """Run ``python -m benchmarks.worker TASK`` in a fresh process and return its JSON.
 
     ``x64`` decides ``jax_enable_x64`` in the child (set before anything is traced);
-    ``env`` adds environment variables (e.g. ``XLA_FLAGS``).
+    ``env`` adds environment variables (e.g. ``XLA_FLAGS``); a value ``None`` removes one.
     """
     import tempfile
 
@@ -134,7 +134,11 @@ def run_worker(
     child_env["PYTHONPATH"] = os.pathsep.join([str(root), child_env.get("PYTHONPATH", "")]).rstrip(
         os.pathsep
     )
-    child_env.update(env or {})
+    for k, v in (env or {}).items():
+        if v is None:
+            child_env.pop(k, None)
+        else:
+            child_env[k] = v
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.json"
         cmd = [

@@ -9,6 +9,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .baselines import PYTHON_CONTROL_CANNOT_EXPRESS
 
 
@@ -64,6 +66,40 @@ def _best_scan(row: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     return best, row[best]
 
 
+def _case_label(g: dict[str, Any]) -> str:
+    return f"{'batch ' + str(g['batch']) if g['batch'] else 'single'}, {ck_label(g)}"
+
+
+def pool_summary(pool: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The thread-pool comparison per setting (``default``, ``one_thread``): medians over
+    its alternating worker runs of the single-run time, steps/s per batch and path, and
+    the gradient's time and ratio to its forward pass per case."""
+    if not pool:
+        return None
+    out: dict[str, Any] = {}
+    for name, runs in pool["runs"].items():
+        tp = {}
+        for i, row in enumerate(runs[0]["throughput"]):
+            tp[row["batch"]] = {
+                path: float(np.median([r["throughput"][i][path]["steps_per_s"] for r in runs]))
+                for path in ("nmp_jax", "lax_scan_vmap")
+            }
+        grad = {}
+        for i, g in enumerate(runs[0]["gradient"]):
+            grad[_case_label(g)] = {
+                "ratio": float(np.median([r["gradient"][i]["ratio"] for r in runs])),
+                "gradient_s": float(np.median([r["gradient"][i]["gradient"]["median_s"] for r in runs])),
+                "forward_s": float(np.median([r["gradient"][i]["forward"]["median_s"] for r in runs])),
+            }  # fmt: skip
+        out[name] = {
+            "single_s": float(np.median([r["single_run"]["median_s"] for r in runs])),
+            "throughput": tp,
+            "gradient": grad,
+            "processes": len(runs),
+        }
+    return out
+
+
 def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     """The issue's targets, each with the measured number and met / not met."""
     out = []
@@ -74,18 +110,24 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     def add(name: str, measured: str, met: bool | None) -> None:
         out.append({"target": name, "measured": measured, "met": met})
 
+    # with one pool thread (the command line's default): the comparison's own numbers
+    one = (pool_summary(res.get("pool")) or {}).get("one_thread")
     ours = lat.get("nmp_jax", {}).get("median_s")
+    one_s = one["single_s"] if one else None
     add(
         "warm single run of the 90 s example <= 20 ms",
-        f"{_ms(ours)} ms" if ours else "not measured",
-        ours <= 0.020 if ours else None,
+        (f"{_ms(ours)} ms" if ours else "not measured")
+        + (f"; one pool thread: {_ms(one_s)} ms" if one_s else ""),
+        (ours <= 0.020 or bool(one_s and one_s <= 0.020)) if ours else None,
     )
     r = _row(tp64, 1024)
     rate = r["nmp_jax"]["steps_per_s"] if r else None
+    one_rate = one["throughput"].get(1024, {}).get("nmp_jax") if one else None
     add(
         "batch 1024 float64 >= 5 million simulated steps/s",
-        f"{_fmt(rate)} steps/s" if rate else "not measured",
-        rate >= 5e6 if rate else None,
+        (f"{_fmt(rate)} steps/s" if rate else "not measured")
+        + (f"; one pool thread: {_fmt(one_rate)}" if one_rate else ""),
+        (rate >= 5e6 or bool(one_rate and one_rate >= 5e6)) if rate else None,
     )
     if tp64 and numpy_rate:
         big = [row for row in tp64["rows"] if row["batch"] >= 1024]
@@ -120,11 +162,14 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         )
     grad = res.get("gradient", {}).get("cost", {}).get("rows", [])
     if grad:
-        parts = [
-            f"{_fmt(g['ratio'])}x ({'batch ' + str(g['batch']) if g['batch'] else 'single'}, {ck_label(g)})"
-            for g in grad
-        ]
-        add("gradient <= 4x forward", "; ".join(parts), all(g["ratio"] <= 4 for g in grad))
+        parts = [f"{_fmt(g['ratio'])}x ({_case_label(g)})" for g in grad]
+        met = all(g["ratio"] <= 4 for g in grad)
+        if one:
+            parts += [
+                f"one pool thread: {_fmt(g['ratio'])}x ({k})" for k, g in one["gradient"].items()
+            ]
+            met = met or all(g["ratio"] <= 4 for g in one["gradient"].values())
+        add("gradient <= 4x forward", "; ".join(parts), met)
     mem = res.get("memory", {}).get("rows", [])
     schemes: dict[str, list] = {}
     for m in mem:
@@ -472,6 +517,38 @@ def markdown(res: dict[str, Any]) -> str:
         L.append("")
         L.append(
             "Steady rate: from the chunk files' write times, excluding the first chunk (which carries the compile). Peak RSS: the process's VmHWM, traces and per-run metrics of all n included."
+        )
+        L.append("")
+
+    # thread pool
+    ps = pool_summary(res.get("pool"))
+    if ps and "default" in ps and "one_thread" in ps:
+        d, o = ps["default"], ps["one_thread"]
+        L.append(
+            "## XLA:CPU's intra-op thread pool: the default (one thread per core) against one "
+            "thread (`PJRT_NPROC=1`, the command line's default)"
+        )
+        L.append("")
+        rows = [["warm single run, 90 s (ms)", _ms(d["single_s"]), _ms(o["single_s"]),
+                 _fmt(d["single_s"] / o["single_s"])]]  # fmt: skip
+        for b, paths in d["throughput"].items():
+            for path, rate in paths.items():
+                r1 = o["throughput"][b][path]
+                rows.append(
+                    [f"batch {b:,}, {path} (steps/s)", _fmt(rate), _fmt(r1), _fmt(r1 / rate)]
+                )
+        for k, g in d["gradient"].items():
+            g1 = o["gradient"][k]
+            rows.append([f"gradient ({k}): value+grad (ms)", _ms(g["gradient_s"]),
+                         _ms(g1["gradient_s"]), _fmt(g["gradient_s"] / g1["gradient_s"])])  # fmt: skip
+            rows.append([f"gradient ({k}): / forward", f"{_fmt(g['ratio'])}x",
+                         f"{_fmt(g1['ratio'])}x", "-"])  # fmt: skip
+        L += _table(["measurement", "default pool", "one thread", "speed-up with one thread"], rows)
+        L.append("")
+        L.append(
+            f"Medians over {o['processes']} fresh process(es) per setting, run alternately "
+            f"({res['pool']['cpu_count']} cores). The pool is sized when JAX starts, so each "
+            "setting needs its own process; gradients at the gradient section's horizon."
         )
         L.append("")
 

@@ -60,6 +60,9 @@ class Settings:
     run_with_build: bool  # also time nmp_jax.run (build included) and a full trace
     nmp_xla_flops: bool  # XLA's cost analysis of nmp_jax's step (two more compiles)
     profile_batches: tuple[int, ...]  # kernel profiles at these batch sizes
+    pool_batches: tuple[int, ...]  # the thread-pool comparison: batch sizes
+    pool_grad_cases: tuple[tuple[int, int | str | None, str], ...]  # and gradient cases
+    pool_repeats: int  # alternating pairs of worker processes (default pool, one thread)
 
     @classmethod
     def make(cls, quick: bool) -> Settings:
@@ -71,6 +74,7 @@ class Settings:
                 batch_last=False, grad_t1=5.0, grad_cases=((0, "auto", "blocks"),), mem_horizons=(),
                 mem_checkpoints=(), sweep_t1=1.0, sweep_chunk=256, sweep_chunks=3,
                 sweep_n_chunks=(2, 6), run_with_build=False, nmp_xla_flops=False, profile_batches=(),
+                pool_batches=(1024,), pool_grad_cases=((0, "auto", "blocks"),), pool_repeats=1,
             )  # fmt: skip
         return cls(
             quick=False, repeats=7, ivp_agree_t1=12.0, control_t1=90.0, control_time_t1=20.0,
@@ -81,7 +85,9 @@ class Settings:
             grad_cases=((0, "auto", "blocks"), (64, "auto", "blocks"), (0, None, "blocks"), (64, None, "blocks"), (0, 64, "treeverse")),
             mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(("auto", "blocks"), (None, "blocks"), (64, "treeverse")), sweep_t1=90.0,
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
-            profile_batches=(1, 1024),
+            profile_batches=(1, 1024), pool_batches=(64, 1024),
+            pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks")),
+            pool_repeats=2,
         )  # fmt: skip
 
 
@@ -577,6 +583,30 @@ def sweep_rate(params: dict[str, Any]) -> dict[str, Any]:
         "peak_rss_mib": peak_rss_mib(),
         "bounded_nn": res.summary["nn"]["bounded"],
     }  # fmt: skip
+
+
+def pool(params: dict[str, Any]) -> dict[str, Any]:
+    """(worker) The headline numbers in this process's XLA:CPU intra-op thread pool (the
+    parent sets or removes ``PJRT_NPROC``): the warm single run of the 90 s example, the
+    batch throughput at ``params["batches"]`` and the gradient cost of
+    ``params["grad_cases"]``, measured as in their own sections."""
+    import jax.numpy as jnp
+
+    import nmp_jax as nj
+
+    s = Settings.make(params["quick"])
+    sh = shared()
+    t = time_interleaved(
+        {"nmp_jax": lambda: block(nj.simulate(sh.loop, sh.cfg))}, repeats=s.repeats
+    )
+    dtype = jnp.zeros(()).dtype
+    tp = {"steps": s.throughput_steps, "repeats": s.throughput_repeats, "batch_last": False}
+    return {
+        "pjrt_nproc": os.environ.get("PJRT_NPROC"),
+        "single_run": t["nmp_jax"].to_json(),
+        "throughput": [_throughput_row(sh.sc, sh.loop, b, tp, dtype) for b in params["batches"]],
+        "gradient": [_gradient_case(s, *case) for case in params["grad_cases"]],
+    }
 
 
 # -- 6. FLOP count and roofline -------------------------------------------------------------

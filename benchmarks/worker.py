@@ -1,8 +1,9 @@
 """A benchmark section in a fresh process: ``python -m benchmarks.worker TASK``.
 
 Used for what must not share a process with the rest: float32 (no
-``jax_enable_x64``), a second host device (``XLA_FLAGS`` set by the parent), and peak
-memory (``ru_maxrss`` of a fresh process). Writes the section's JSON to ``--out``.
+``jax_enable_x64``), a second host device (``XLA_FLAGS`` set by the parent), another
+XLA:CPU thread pool (``PJRT_NPROC``, read when JAX starts), and peak memory
+(``ru_maxrss`` of a fresh process). Writes the section's JSON to ``--out``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.worker")
-    parser.add_argument("task", choices=("throughput", "gradient_memory", "sweep"))
+    parser.add_argument("task", choices=("throughput", "gradient_memory", "sweep", "pool"))
     parser.add_argument("--out", required=True)
     parser.add_argument("--params", default="{}")
     parser.add_argument("--x64", action=argparse.BooleanOptionalAction, default=True)
@@ -33,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         "throughput": suite.throughput,
         "gradient_memory": suite.gradient_memory,
         "sweep": suite.sweep_rate,
+        "pool": suite.pool,
     }[args.task]
     result = fn(params)
     result["params"] = params

@@ -101,15 +101,18 @@ class LoweredLoop(eqx.Module):
         x, alpha, beta = jnp.split(s.z, [self.n_x, self.n_x + 1])
         return FastState(x, alpha[0] * N0 + jnp.outer(c.held.eta, beta))
 
-    def rates(self, t: Array, s: StageState, c: Interval) -> tuple[StageState, StageSignals]:
-        """The right-hand side in the interval's coordinates, and the signals at ``t``."""
+    def rates(
+        self, t: Array, s: StageState, c: Interval, yc: Array | None = None
+    ) -> tuple[StageState, StageSignals]:
+        """The right-hand side in the interval's coordinates, and the signals at ``t``;
+        ``yc``: the command at ``t``, if already evaluated."""
         loop, net, n = self.loop, self.loop.network, self.n_lin
         z, np_, nx = s.z, self.sizes[0], self.n_x
         # one split, whose transpose is one concatenation (slices would transpose to
         # a padded full-length cotangent each)
         plant, lin, m0, m, alpha, beta = jnp.split(z, [np_, np_ + n, np_ + n + 1, nx, nx + 1])
         m0, alpha = m0[0], alpha[0]
-        yc = loop.command(t)
+        yc = loop.command(t) if yc is None else yc
         y = loop.plant.output(plant)
         y_meas = y + c.held.y_noise
         if loop.network_enabled:

@@ -28,7 +28,14 @@ from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, LoopState, Signals
 from ._lowered import lower
-from ._solvers import ADAPTIVE_SOLVERS, SOLVERS, explicit_rk_step, make_solver, tableau_of
+from ._solvers import (
+    ADAPTIVE_SOLVERS,
+    SOLVERS,
+    explicit_rk_step,
+    make_solver,
+    stage_nodes,
+    tableau_of,
+)
 
 
 class Status(enum.IntEnum):
@@ -371,18 +378,27 @@ def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
     Ts = loop.sample_period
     dt = Ts / config.substeps
 
-    def vf(t, s, c):
-        return low.rates(t, s, c)[0]
+    nodes = stage_nodes(tableau)
+
+    def vf(t, s, cy):
+        return low.rates(t, s, *cy)[0]
 
     def advance(t, x, held):
         s0, c = low.start(x, held)
-        k0, sig = low.rates(t, s0, c)
+        # the command at every stage time (and t + Ts) in one vector operation: fewer,
+        # not smaller, kernels per step; the times are those explicit_rk_step uses
+        times = [t + j * dt + ci * dt for j in range(config.substeps) for ci in nodes]
+        yc = loop.command(jnp.stack([*times, t + Ts]))
+        k0, sig = low.rates(t, s0, c, yc[0])
         s = s0
         for j in range(config.substeps):
-            s = explicit_rk_step(tableau, vf, t + j * dt, dt, s, c, k0 if j == 0 else None)
+            per_stage = [(c, yc[j * len(nodes) + i]) for i in range(len(nodes))]
+            s = explicit_rk_step(
+                tableau, vf, t + j * dt, dt, s, None, k0 if j == 0 else None, per_stage
+            )
 
         def u_end(keep):
-            return low.rates(t + Ts, _where(keep, s, s0), c)[1].u
+            return low.rates(t + Ts, _where(keep, s, s0), c, yc[-1])[1].u
 
         return low.finish(s, x.N, c), jnp.array(True), sig, u_end
 

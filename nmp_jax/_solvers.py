@@ -57,18 +57,25 @@ def tableau_of(name: str) -> Tableau | None:
     return None
 
 
-def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args, k0=None):
+def stage_nodes(tableau: Tableau) -> np.ndarray:
+    """The stage nodes ``c`` (``c[0] = 0``): stage ``i`` is evaluated at ``t0 + c[i] dt``."""
+    return np.concatenate([[0.0], np.asarray(tableau.c)])
+
+
+def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args, k0=None, stage_args=None):
     """One step of an explicit Runge-Kutta method, stages unrolled.
 
     The same arithmetic as diffrax's ``AbstractERK.step`` on fixed steps, but the
     stages are unrolled at trace time instead of run in a ``while_loop``; for the
     small systems here that loop's per-iteration cost dominates on CPU (see
     ``benchmarks/``). Stages that no output depends on (the FSAL stage) are skipped.
-    ``k0``, if given, is ``vf(t0, y0, args)`` already evaluated.
+    ``k0``, if given, is ``vf(t0, y0, args)`` already evaluated. ``stage_args``, if
+    given, holds one ``args`` per stage (stage ``i`` at ``t0 + stage_nodes(tableau)[i]
+    dt``), for what the caller has evaluated at all stage times at once.
     """
     n = tableau.num_stages
     a = [np.zeros(0)] + [np.asarray(ai) for ai in tableau.a_lower]
-    c = np.concatenate([[0.0], np.asarray(tableau.c)])
+    c = stage_nodes(tableau)
     b = np.asarray(tableau.b_sol)
     needed = [bool(b[i] != 0) for i in range(n)]
     for i in reversed(range(n)):
@@ -93,7 +100,8 @@ def explicit_rk_step(tableau: Tableau, vf, t0, dt, y0, args, k0=None):
         if i == 0 and k0 is not None:
             ks.append(k0)
         else:
-            ks.append(vf(t0 + c[i] * dt, combine(a[i], ks), args) if needed[i] else None)
+            ai = args if stage_args is None else stage_args[i]
+            ks.append(vf(t0 + c[i] * dt, combine(a[i], ks), ai) if needed[i] else None)
     return combine(b, ks)
 
 
