@@ -596,9 +596,9 @@ def pool(params: dict[str, Any]) -> dict[str, Any]:
 
     s = Settings.make(params["quick"])
     sh = shared()
-    t = time_interleaved(
-        {"nmp_jax": lambda: block(nj.simulate(sh.loop, sh.cfg))}, repeats=s.repeats
-    )
+    # the single run is short and the pools' difference small: more repeats than elsewhere
+    run = {"nmp_jax": lambda: block(nj.simulate(sh.loop, sh.cfg))}
+    t = time_interleaved(run, repeats=max(s.repeats, 15))
     dtype = jnp.zeros(()).dtype
     tp = {"steps": s.throughput_steps, "repeats": s.throughput_repeats, "batch_last": False}
     return {
