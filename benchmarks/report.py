@@ -495,7 +495,7 @@ def markdown(res: dict[str, Any]) -> str:
         )
         L.append("")
         L.append(
-            "Steady state from the chunk files' write times (the first chunk carries the compile). Each `sweep()` call compiles anew."
+            "Steady state from the chunk files' write times (the first chunk carries the compile). Each worker process compiles once, in its first chunk."
         )
         L.append("")
     swn = res.get("sweep_n")
