@@ -3,7 +3,7 @@
 Writes ``DIR/*.json`` (one file per section, the machine's description in
 ``machine.json``), ``DIR/README_table.md`` and ``DIR/throughput.png``; default ``DIR`` is
 ``benchmarks/results`` (``benchmarks/results/quick`` with ``--quick``). ``--quick`` runs a small subset (fewer batch sizes, short
-horizons where a per-step cost is measured, no memory-vs-horizon) in under two minutes
+horizons where a per-step cost is measured, no memory-vs-horizon, no thread-pool comparison) in under two minutes
 on an idle 2-core machine.
 """
 
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             res["sweep_n"].append(run_worker("sweep", p, x64=True))
         _save(out, "sweep_n", res["sweep_n"])
 
-    if "pool" in only:
+    if "pool" in only and s.pool_repeats:
         # XLA:CPU's intra-op pool is sized when JAX starts: one fresh process per setting,
         # alternating, so that both see the same machine load
         params = {

@@ -62,7 +62,7 @@ class Settings:
     profile_batches: tuple[int, ...]  # kernel profiles at these batch sizes
     pool_batches: tuple[int, ...]  # the thread-pool comparison: batch sizes
     pool_grad_cases: tuple[tuple[int, int | str | None, str], ...]  # and gradient cases
-    pool_repeats: int  # alternating pairs of worker processes (default pool, one thread)
+    pool_repeats: int  # alternating pairs of worker processes (default pool, one thread); 0: skip
 
     @classmethod
     def make(cls, quick: bool) -> Settings:
@@ -74,7 +74,7 @@ class Settings:
                 batch_last=False, grad_t1=5.0, grad_cases=((0, "auto", "blocks"),), mem_horizons=(),
                 mem_checkpoints=(), sweep_t1=1.0, sweep_chunk=256, sweep_chunks=3,
                 sweep_n_chunks=(2, 6), run_with_build=False, nmp_xla_flops=False, profile_batches=(),
-                pool_batches=(1024,), pool_grad_cases=((0, "auto", "blocks"),), pool_repeats=1,
+                pool_batches=(), pool_grad_cases=(), pool_repeats=0,  # skipped: 2 min budget
             )  # fmt: skip
         return cls(
             quick=False, repeats=7, ivp_agree_t1=12.0, control_t1=90.0, control_time_t1=20.0,
