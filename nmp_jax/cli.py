@@ -24,22 +24,55 @@ import numpy as np
 EXIT_NOT_FINISHED = 3
 
 
+def _jax_started() -> bool:
+    try:  # a private helper of JAX's; without it, assume JAX has not started
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:
+        return False
+    return backends_are_initialized()
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _set_host_devices(devices: int | None, command: str) -> None:
+    """The number of CPU devices (``jax_num_cpu_devices``) before JAX starts. ``None``:
+    one per usable core for ``sweep``, which shards its chunks over them (1.85x on 2
+    cores, README "Monte Carlo robustness sweeps"), else JAX's default. Only the CPU
+    backend's device count; a GPU, if present, stays the default device."""
+    explicit = devices is not None
+    if not explicit:
+        if command != "sweep" or "xla_force_host_platform_device_count" in os.environ.get(
+            "XLA_FLAGS", ""
+        ):
+            return
+        devices = _usable_cores()
+    if _jax_started():
+        if explicit:
+            print(
+                "nmp-jax: note: --host-devices has no effect once JAX has started", file=sys.stderr
+            )
+        return
+    import jax
+
+    jax.config.update("jax_num_cpu_devices", devices)
+
+
 def _set_cpu_threads(threads: int | None) -> None:
     """Size XLA:CPU's intra-op thread pool (``PJRT_NPROC``) before JAX creates its CPU
     client. ``None``: keep ``PJRT_NPROC`` / ``NPROC`` if set, else 1. 0: XLA's default
     (one thread per core). The loop's kernels are small: the thunk executor's hand-offs
     between pool threads cost more than they gain (README, "XLA:CPU's thread pool")."""
-    try:  # a private helper of JAX's; without it, assume JAX has not started
-        from jax._src.xla_bridge import backends_are_initialized
-    except ImportError:
-        backends_are_initialized = lambda: False  # noqa: E731
-
     explicit = threads is not None
     if not explicit:
         if "PJRT_NPROC" in os.environ or "NPROC" in os.environ:
             return
         threads = 1
-    if backends_are_initialized():
+    if _jax_started():
         # called in a process that already computed (a notebook, a test): too late
         if explicit:
             print(
@@ -358,6 +391,16 @@ def _cpu_threads_arg(text: str) -> int:
     return n
 
 
+def _positive_int_arg(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return n
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="nmp-jax",
@@ -372,6 +415,14 @@ def make_parser() -> argparse.ArgumentParser:
         help="threads of XLA:CPU's intra-op pool (PJRT_NPROC; 0: one per core, XLA's "
         "default). Default: PJRT_NPROC if set, else 1, measured faster for this loop's "
         "small kernels. No effect on a GPU's kernels",
+    )
+    p.add_argument(
+        "--host-devices",
+        type=_positive_int_arg,
+        default=None,
+        metavar="N",
+        help="CPU devices for JAX (jax_num_cpu_devices). Default: one per usable core for "
+        "sweep, which shards its chunks over them; JAX's default (1) otherwise",
     )
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser("simulate", help="simulate one scenario and write its arrays")
@@ -449,6 +500,7 @@ def make_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
     _set_cpu_threads(args.cpu_threads)
+    _set_host_devices(args.host_devices, args.command)
     _enable_x64()
     from nmp_jax import ScenarioError
 

@@ -115,6 +115,7 @@ CLI_BAD_ARGS = [
     ("sweep-file-bad-seed", ["sweep", "--config", "{cfg}", "--sweep", "{seed}", "--out", "{tmp}/s"], "sweep.seed"),
     ("cpu-threads-negative", ["--cpu-threads", "-1", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
     ("cpu-threads-text", ["--cpu-threads", "all", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
+    ("host-devices-zero", ["--host-devices", "0", "sweep", "--config", "{cfg}", "--n", "2", "--out", "{tmp}/s"], "--host-devices"),
 ]  # fmt: skip
 
 
@@ -198,6 +199,38 @@ def test_cli_cpu_threads_sets_the_pool_before_jax_starts(arg, preset, started, e
     assert proc.stdout.split() == [expected]
     if started == "started":
         assert "no effect once JAX has started" in proc.stderr
+
+
+_DEVICES = """
+import sys
+import jax
+from nmp_jax import cli
+arg = None if sys.argv[1] == "default" else int(sys.argv[1])
+cli._set_host_devices(arg, sys.argv[2])
+print(jax.device_count("cpu"))
+"""
+
+
+@pytest.mark.parametrize(
+    "arg,command,xla_flags,expected",
+    [
+        ("default", "sweep", None, "cores"),  # sweep: one CPU device per usable core
+        ("default", "simulate", None, "1"),  # other commands: JAX's default
+        ("3", "simulate", None, "3"),
+        ("default", "sweep", "--xla_force_host_platform_device_count=5", "5"),  # the user's
+    ],
+)
+def test_cli_host_devices(arg, command, xla_flags, expected):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if xla_flags is not None:
+        env["XLA_FLAGS"] = xla_flags
+    proc = subprocess.run(
+        [sys.executable, "-c", _DEVICES, arg, command],
+        capture_output=True, text=True, timeout=120, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert proc.stdout.split() == [str(cores) if expected == "cores" else expected]
 
 
 # -- 2. the scenario parser, fuzzed ------------------------------------------------------
