@@ -124,6 +124,15 @@ def main(argv: list[str] | None = None) -> int:
                 "throughput", {**common, "batches": list(batches)}, x64=x64
             )
             _save(out, f"throughput_{dtype}", res[f"throughput_{dtype}"])
+        if s.sharded_batches:
+            _log(
+                f"batch throughput float64 sharded over 2 host devices, batches {s.sharded_batches}"
+            )
+            env = {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()}  # fmt: skip
+            p = {"steps": s.throughput_steps, "repeats": s.throughput_repeats,
+                 "batches": list(s.sharded_batches)}  # fmt: skip
+            res["throughput_sharded"] = run_worker("throughput_sharded", p, x64=True, env=env)
+            _save(out, "throughput_sharded", res["throughput_sharded"])
 
     # the two sections write separate files, so that rerunning one keeps the other
     if "gradient" in only:
@@ -219,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
 
 _SAVED = (
     "agreement", "latency", "flops", "throughput_float64", "throughput_float32", "gradient",
-    "memory", "sweep", "sweep_n", "pool", "profile",
+    "memory", "sweep", "sweep_n", "pool", "profile", "throughput_sharded",
 )  # fmt: skip
 
 

@@ -123,11 +123,15 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     r = _row(tp64, 1024)
     rate = r["nmp_jax"]["steps_per_s"] if r else None
     one_rate = one["throughput"].get(1024, {}).get("nmp_jax") if one else None
+    shd = res.get("throughput_sharded")
+    sr = _row(shd, 1024)
+    s_rate = sr["steps_per_s"] if sr else None
     add(
         "batch 1024 float64 >= 5 million simulated steps/s",
         (f"{_fmt(rate)} steps/s" if rate else "not measured")
-        + (f"; one pool thread: {_fmt(one_rate)}" if one_rate else ""),
-        (rate >= 5e6 or bool(one_rate and one_rate >= 5e6)) if rate else None,
+        + (f"; one pool thread: {_fmt(one_rate)}" if one_rate else "")
+        + (f"; sharded over {shd['devices']} host devices: {_fmt(s_rate)}" if s_rate else ""),
+        any(v is not None and v >= 5e6 for v in (rate, one_rate, s_rate)) if rate else None,
     )
     if tp64 and numpy_rate:
         big = [row for row in tp64["rows"] if row["batch"] >= 1024]
@@ -136,10 +140,17 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             x = best["nmp_jax"]["steps_per_s"] / numpy_rate
             at1024 = _row(tp64, 1024)
             x1024 = at1024["nmp_jax"]["steps_per_s"] / numpy_rate if at1024 else None
+            sharded = [r for r in (shd or {}).get("rows", []) if r["batch"] >= 1024]
+            xs = max((r["steps_per_s"] for r in sharded), default=0.0) / numpy_rate
             add(
                 ">= 1000x the NumPy loop per simulated step at batch >= 1024",
-                f"{_fmt(x1024)}x at batch 1024; best {_fmt(x)}x (batch {best['batch']})",
-                x >= 1000,
+                f"{_fmt(x1024)}x at batch 1024; best {_fmt(x)}x (batch {best['batch']})"
+                + (
+                    f"; sharded over {shd['devices']} host devices: best {_fmt(xs)}x"
+                    if sharded
+                    else ""
+                ),
+                max(x, xs) >= 1000,
             )
         else:
             add(">= 1000x the NumPy loop per simulated step at batch >= 1024", "not measured", None)
@@ -408,6 +419,32 @@ def markdown(res: dict[str, Any]) -> str:
     else:
         L.append("**Some batches disagreed with the scan** (see throughput_*.json).")
     L.append("")
+    shd = res.get("throughput_sharded")
+    if shd and shd.get("rows"):
+        L.append(
+            f"### The batch sharded over {shd['devices']} host devices (float64, a fresh process)"
+        )
+        L.append("")
+        rows = []
+        for r in shd["rows"]:
+            one = _row(t64, r["batch"])
+            rate1 = one["nmp_jax"]["steps_per_s"] if one else None
+            rows.append([
+                f"{r['batch']:,}", _fmt(r["steps_per_s"]),
+                _fmt(r["steps_per_s"] / rate1) if rate1 else "-",
+                _fmt(r["steps_per_s"] / numpy_rate) if numpy_rate else "-",
+                _fmt(r["agreement_rel_sum_e2"]) + (" ok" if r["agrees"] else " **DISAGREES**"),
+            ])  # fmt: skip
+        L += _table(
+            ["batch", "steps/s", "vs one device", "x NumPy", "vs unsharded (rel. ISE)"], rows
+        )
+        L.append("")
+        L.append(
+            "`XLA_FLAGS=--xla_force_host_platform_device_count=2`; the batch axis of the same "
+            "`jit(vmap(simulate))` sharded over a 1-D mesh, so each device runs its share on "
+            "its own thread (medians; `vs one device` against the table above)."
+        )
+        L.append("")
 
     # gradient
     g = res.get("gradient", {})

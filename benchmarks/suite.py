@@ -8,6 +8,7 @@ Sections that need a fresh process (float32, a second host device, peak memory) 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import tempfile
@@ -62,6 +63,7 @@ class Settings:
     profile_batches: tuple[int, ...]  # kernel profiles at these batch sizes
     pool_batches: tuple[int, ...]  # the thread-pool comparison: batch sizes
     pool_grad_cases: tuple[tuple[int, int | str | None, str], ...]  # and gradient cases
+    sharded_batches: tuple[int, ...]  # batch throughput sharded over 2 host devices
     pool_repeats: int  # alternating pairs of worker processes (default pool, one thread); 0: skip
 
     @classmethod
@@ -75,6 +77,7 @@ class Settings:
                 mem_checkpoints=(), sweep_t1=1.0, sweep_chunk=256, sweep_chunks=3,
                 sweep_n_chunks=(2, 6), run_with_build=False, nmp_xla_flops=False, profile_batches=(),
                 pool_batches=(), pool_grad_cases=(), pool_repeats=0,  # skipped: 2 min budget
+                sharded_batches=(1024,),
             )  # fmt: skip
         return cls(
             quick=False, repeats=7, ivp_agree_t1=12.0, control_t1=90.0, control_time_t1=20.0,
@@ -87,7 +90,7 @@ class Settings:
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024), pool_batches=(64, 1024),
             pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks")),
-            pool_repeats=2,
+            pool_repeats=2, sharded_batches=(256, 1024, 4096, 16384),
         )  # fmt: skip
 
 
@@ -480,6 +483,54 @@ def throughput(params: dict[str, Any]) -> dict[str, Any]:
     loop = built(sc)
     rows = [_throughput_row(sc, loop, batch, params, dtype) for batch in params["batches"]]
     return {"dtype": str(dtype), "rows": rows, "x64": bool(jax.config.jax_enable_x64)}
+
+
+def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
+    """(worker) Simulated steps per second of the same batches as :func:`throughput`,
+    the batch axis sharded over this process's devices (the parent sets the host device
+    count): ``jax.jit`` partitions the ``vmap`` over a 1-D mesh, each device runs its
+    share. Checked against the unsharded batch (same process) before it is timed."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    import nmp_jax as nj
+
+    sc = example()
+    loop = built(sc)
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    shard = NamedSharding(mesh, PartitionSpec("batch"))
+    rows = []
+    for batch in params["batches"]:
+        K = _intervals_for(batch, params["steps"])
+        cfg = dataclasses.replace(sc.simulation, t1=K * sc.sample_period, save_every=K)
+        amps = jnp.linspace(0.5, 2.0, batch)
+        z11 = jnp.linspace(0.8, 1.0, batch)
+
+        @eqx.filter_jit
+        def ours(loop, amps, z11, cfg=cfg):
+            def one(a, z):
+                lp = eqx.tree_at(lambda lp: (lp.command.amplitude, lp.plant.z1_z1), loop, (a, z))
+                return nj.simulate(lp, cfg).metrics.sum_e2
+
+            return jax.vmap(one)(amps, z11)
+
+        a_s, z_s = jax.device_put(amps, shard), jax.device_put(z11, shard)
+        t0 = time.perf_counter()
+        e_sharded = np.asarray(block(ours(loop, a_s, z_s)))
+        first = time.perf_counter() - t0
+        e_plain = np.asarray(block(ours(loop, amps, z11)))
+        rel = float(np.max(np.abs(e_sharded - e_plain) / np.maximum(np.abs(e_plain), 1e-30)))
+        call = functools.partial(ours, loop, a_s, z_s)
+        t = time_one(lambda call=call: block(call()), repeats=params["repeats"], warmup=0)
+        j = t.to_json()
+        rows.append({
+            "batch": batch, "intervals": K, "steps_per_call": batch * K,
+            "agreement_rel_sum_e2": rel, "agreement_tolerance": 1e-12, "agrees": rel <= 1e-12,
+            "first_call_s": first, "steps_per_s": batch * K / t.median, **j,
+        })  # fmt: skip
+    return {"devices": len(jax.devices()), "rows": rows}
 
 
 # -- 4. gradient cost ----------------------------------------------------------------------

@@ -16,7 +16,9 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.worker")
-    parser.add_argument("task", choices=("throughput", "gradient_memory", "sweep", "pool"))
+    parser.add_argument(
+        "task", choices=("throughput", "throughput_sharded", "gradient_memory", "sweep", "pool")
+    )
     parser.add_argument("--out", required=True)
     parser.add_argument("--params", default="{}")
     parser.add_argument("--x64", action=argparse.BooleanOptionalAction, default=True)
@@ -32,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     params = json.loads(args.params)
     fn = {
         "throughput": suite.throughput,
+        "throughput_sharded": suite.throughput_sharded,
         "gradient_memory": suite.gradient_memory,
         "sweep": suite.sweep_rate,
         "pool": suite.pool,
