@@ -24,12 +24,19 @@ import numpy as np
 EXIT_NOT_FINISHED = 3
 
 
-def _jax_started() -> bool:
+def _can_still_set(option: str, explicit: bool) -> bool:
+    """Whether JAX has yet to start (so that a setting read at start-up still applies);
+    if not, say so when the user asked for ``option``."""
     try:  # a private helper of JAX's; without it, assume JAX has not started
         from jax._src.xla_bridge import backends_are_initialized
     except ImportError:
-        return False
-    return backends_are_initialized()
+        return True
+    if not backends_are_initialized():
+        return True
+    # called in a process that already computed (a notebook, a test): too late
+    if explicit:
+        print(f"nmp-jax: note: {option} has no effect once JAX has started", file=sys.stderr)
+    return False
 
 
 def _usable_cores() -> int:
@@ -46,20 +53,14 @@ def _set_host_devices(devices: int | None, command: str) -> None:
     backend's device count; a GPU, if present, stays the default device."""
     explicit = devices is not None
     if not explicit:
-        if command != "sweep" or "xla_force_host_platform_device_count" in os.environ.get(
-            "XLA_FLAGS", ""
-        ):
+        flags = os.environ.get("XLA_FLAGS", "")
+        if command != "sweep" or "xla_force_host_platform_device_count" in flags:
             return
         devices = _usable_cores()
-    if _jax_started():
-        if explicit:
-            print(
-                "nmp-jax: note: --host-devices has no effect once JAX has started", file=sys.stderr
-            )
-        return
-    import jax
+    if _can_still_set("--host-devices", explicit):
+        import jax
 
-    jax.config.update("jax_num_cpu_devices", devices)
+        jax.config.update("jax_num_cpu_devices", devices)
 
 
 def _set_cpu_threads(threads: int | None) -> None:
@@ -72,12 +73,7 @@ def _set_cpu_threads(threads: int | None) -> None:
         if "PJRT_NPROC" in os.environ or "NPROC" in os.environ:
             return
         threads = 1
-    if _jax_started():
-        # called in a process that already computed (a notebook, a test): too late
-        if explicit:
-            print(
-                "nmp-jax: note: --cpu-threads has no effect once JAX has started", file=sys.stderr
-            )
+    if not _can_still_set("--cpu-threads", explicit):
         return
     if threads == 0:
         os.environ.pop("PJRT_NPROC", None)
@@ -381,24 +377,19 @@ def cmd_tune(args) -> int:
     return 0
 
 
-def _cpu_threads_arg(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return n
+def _int_at_least(minimum: int):
+    """An argparse ``type``: an integer ``>= minimum``."""
 
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            n = minimum - 1
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return n
 
-def _positive_int_arg(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        n = 0
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return n
+    return parse
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -409,7 +400,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cpu-threads",
-        type=_cpu_threads_arg,
+        type=_int_at_least(0),
         default=None,
         metavar="N",
         help="threads of XLA:CPU's intra-op pool (PJRT_NPROC; 0: one per core, XLA's "
@@ -418,7 +409,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--host-devices",
-        type=_positive_int_arg,
+        type=_int_at_least(1),
         default=None,
         metavar="N",
         help="CPU devices for JAX (jax_num_cpu_devices). Default: one per usable core for "

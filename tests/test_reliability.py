@@ -166,6 +166,17 @@ def test_cli_subprocess_exit_status_and_no_traceback(tmp_path):
     )
 
 
+def _fresh_process(code: str, args: list[str], drop: tuple[str, ...], **env: str):
+    """Run ``code`` in a new interpreter (JAX not started), without the variables
+    ``drop`` and with ``env``; its stdout split into words, and its stderr."""
+    full = {k: v for k, v in os.environ.items() if k not in drop} | env
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=120, env=full
+    )
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout.split(), proc.stderr
+
+
 _POOL = """
 import os, sys
 import jax.numpy as jnp
@@ -188,17 +199,11 @@ print(os.environ.get("PJRT_NPROC", "unset"))
     ],
 )
 def test_cli_cpu_threads_sets_the_pool_before_jax_starts(arg, preset, started, expected):
-    env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "NPROC")}
-    if preset is not None:
-        env["PJRT_NPROC"] = preset
-    proc = subprocess.run(
-        [sys.executable, "-c", _POOL, arg, started],
-        capture_output=True, text=True, timeout=120, env=env,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == [expected]
+    env = {} if preset is None else {"PJRT_NPROC": preset}
+    out, err = _fresh_process(_POOL, [arg, started], ("PJRT_NPROC", "NPROC"), **env)
+    assert out == [expected]
     if started == "started":
-        assert "no effect once JAX has started" in proc.stderr
+        assert "no effect once JAX has started" in err
 
 
 _DEVICES = """
@@ -221,16 +226,10 @@ print(jax.device_count("cpu"))
     ],
 )
 def test_cli_host_devices(arg, command, xla_flags, expected):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    if xla_flags is not None:
-        env["XLA_FLAGS"] = xla_flags
-    proc = subprocess.run(
-        [sys.executable, "-c", _DEVICES, arg, command],
-        capture_output=True, text=True, timeout=120, env=env,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
+    env = {} if xla_flags is None else {"XLA_FLAGS": xla_flags}
+    out, _ = _fresh_process(_DEVICES, [arg, command], ("XLA_FLAGS",), **env)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert proc.stdout.split() == [str(cores) if expected == "cores" else expected]
+    assert out == [str(cores) if expected == "cores" else expected]
 
 
 # -- 2. the scenario parser, fuzzed ------------------------------------------------------
