@@ -46,13 +46,15 @@ def _usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _set_host_devices(devices: int | None, command: str) -> None:
+def _set_host_devices(devices: int | None, command: str, *, defaults: bool) -> None:
     """The number of CPU devices (``jax_num_cpu_devices``) before JAX starts. ``None``:
-    one per usable core for ``sweep``, which shards its chunks over them (1.85x on 2
-    cores, README "Monte Carlo robustness sweeps"), else JAX's default. Only the CPU
-    backend's device count; a GPU, if present, stays the default device."""
+    with ``defaults``, one per usable core for ``sweep``, which shards its chunks over
+    them (1.85x on 2 cores, README "Monte Carlo robustness sweeps"), else JAX's default.
+    Only the CPU backend's device count; a GPU, if present, stays the default device."""
     explicit = devices is not None
     if not explicit:
+        if not defaults:
+            return
         flags = os.environ.get("XLA_FLAGS", "")
         if command != "sweep" or "xla_force_host_platform_device_count" in flags:
             return
@@ -63,14 +65,15 @@ def _set_host_devices(devices: int | None, command: str) -> None:
         jax.config.update("jax_num_cpu_devices", devices)
 
 
-def _set_cpu_threads(threads: int | None) -> None:
+def _set_cpu_threads(threads: int | None, *, defaults: bool) -> None:
     """Size XLA:CPU's intra-op thread pool (``PJRT_NPROC``) before JAX creates its CPU
-    client. ``None``: keep ``PJRT_NPROC`` / ``NPROC`` if set, else 1. 0: XLA's default
-    (one thread per core). The loop's kernels are small: the thunk executor's hand-offs
-    between pool threads cost more than they gain (README, "XLA:CPU's thread pool")."""
+    client. ``None``: with ``defaults``, keep ``PJRT_NPROC`` / ``NPROC`` if set, else 1.
+    0: XLA's default (one thread per core). The loop's kernels are small: the thunk
+    executor's hand-offs between pool threads cost more than they gain (README,
+    "XLA:CPU's thread pool")."""
     explicit = threads is not None
     if not explicit:
-        if "PJRT_NPROC" in os.environ or "NPROC" in os.environ:
+        if not defaults or "PJRT_NPROC" in os.environ or "NPROC" in os.environ:
             return
         threads = 1
     if not _can_still_set("--cpu-threads", explicit):
@@ -490,8 +493,11 @@ def make_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = make_parser().parse_args(argv)
-    _set_cpu_threads(args.cpu_threads)
-    _set_host_devices(args.host_devices, args.command)
+    # the process-wide defaults only when this is the process's command line (argv from
+    # sys.argv), not when a program calls main([...]) in its own process
+    own = argv is None
+    _set_cpu_threads(args.cpu_threads, defaults=own)
+    _set_host_devices(args.host_devices, args.command, defaults=own)
     _enable_x64()
     from nmp_jax import ScenarioError
 

@@ -183,24 +183,25 @@ import jax.numpy as jnp
 from nmp_jax import cli
 if sys.argv[2] == "started":
     jnp.zeros(1).block_until_ready()
-cli._set_cpu_threads(None if sys.argv[1] == "default" else int(sys.argv[1]))
+cli._set_cpu_threads(None if sys.argv[1] == "default" else int(sys.argv[1]), defaults=sys.argv[3] == "own")
 print(os.environ.get("PJRT_NPROC", "unset"))
 """
 
 
 @pytest.mark.parametrize(
-    "arg,preset,started,expected",
+    "arg,preset,started,caller,expected",
     [
-        ("default", None, "fresh", "1"),  # the command line's default: one pool thread
-        ("default", "4", "fresh", "4"),  # the user's own PJRT_NPROC wins
-        ("3", "4", "fresh", "3"),  # an explicit --cpu-threads wins over it
-        ("0", "4", "fresh", "unset"),  # 0: XLA's default pool
-        ("2", None, "started", "unset"),  # too late once JAX has computed: unchanged
+        ("default", None, "fresh", "own", "1"),  # the command line's default: one thread
+        ("default", None, "fresh", "main([...])", "unset"),  # no default for a program's call
+        ("default", "4", "fresh", "own", "4"),  # the user's own PJRT_NPROC wins
+        ("3", "4", "fresh", "own", "3"),  # an explicit --cpu-threads wins over it
+        ("0", "4", "fresh", "own", "unset"),  # 0: XLA's default pool
+        ("2", None, "started", "own", "unset"),  # too late once JAX has computed: unchanged
     ],
 )
-def test_cli_cpu_threads_sets_the_pool_before_jax_starts(arg, preset, started, expected):
+def test_cli_cpu_threads_sets_the_pool_before_jax_starts(arg, preset, started, caller, expected):
     env = {} if preset is None else {"PJRT_NPROC": preset}
-    out, err = _fresh_process(_POOL, [arg, started], ("PJRT_NPROC", "NPROC"), **env)
+    out, err = _fresh_process(_POOL, [arg, started, caller], ("PJRT_NPROC", "NPROC"), **env)
     assert out == [expected]
     if started == "started":
         assert "no effect once JAX has started" in err
@@ -211,7 +212,7 @@ import sys
 import jax
 from nmp_jax import cli
 arg = None if sys.argv[1] == "default" else int(sys.argv[1])
-cli._set_host_devices(arg, sys.argv[2])
+cli._set_host_devices(arg, sys.argv[2], defaults=sys.argv[3] == "own")
 print(jax.device_count("cpu"))
 """
 
@@ -225,9 +226,13 @@ print(jax.device_count("cpu"))
         ("default", "sweep", "--xla_force_host_platform_device_count=5", "5"),  # the user's
     ],
 )
-def test_cli_host_devices(arg, command, xla_flags, expected):
+@pytest.mark.parametrize("caller", ["own", "main([...])"])
+def test_cli_host_devices(arg, command, xla_flags, expected, caller):
+    # main([...]) called by a program: no process-wide default, only an explicit option
+    if caller != "own" and arg == "default" and xla_flags is None:
+        expected = "1"
     env = {} if xla_flags is None else {"XLA_FLAGS": xla_flags}
-    out, _ = _fresh_process(_DEVICES, [arg, command], ("XLA_FLAGS",), **env)
+    out, _ = _fresh_process(_DEVICES, [arg, command, caller], ("XLA_FLAGS",), **env)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert out == [str(cores) if expected == "cores" else expected]
 
