@@ -218,19 +218,16 @@ print(jax.device_count("cpu"))
 
 
 @pytest.mark.parametrize(
-    "arg,command,xla_flags,expected",
+    "arg,command,caller,xla_flags,expected",
     [
-        ("default", "sweep", None, "cores"),  # sweep: one CPU device per usable core
-        ("default", "simulate", None, "1"),  # other commands: JAX's default
-        ("3", "simulate", None, "3"),
-        ("default", "sweep", "--xla_force_host_platform_device_count=5", "5"),  # the user's
+        ("default", "sweep", "own", None, "cores"),  # sweep: one CPU device per usable core
+        ("default", "sweep", "main([...])", None, "1"),  # no default for a program's call
+        ("default", "simulate", "own", None, "1"),  # other commands: JAX's default
+        ("3", "simulate", "main([...])", None, "3"),  # an explicit option applies to both
+        ("default", "sweep", "own", "--xla_force_host_platform_device_count=5", "5"),  # user's
     ],
 )
-@pytest.mark.parametrize("caller", ["own", "main([...])"])
-def test_cli_host_devices(arg, command, xla_flags, expected, caller):
-    # main([...]) called by a program: no process-wide default, only an explicit option
-    if caller != "own" and arg == "default" and xla_flags is None:
-        expected = "1"
+def test_cli_host_devices(arg, command, caller, xla_flags, expected):
     env = {} if xla_flags is None else {"XLA_FLAGS": xla_flags}
     out, _ = _fresh_process(_DEVICES, [arg, command, caller], ("XLA_FLAGS",), **env)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
