@@ -398,23 +398,13 @@ def _intervals_for(batch: int, steps: int) -> int:
     return int(min(9000, max(100, math.ceil(steps / batch / 100) * 100)))
 
 
-def _throughput_row(
-    sc: Any, loop: Any, batch: int, params: dict[str, Any], dtype: Any
-) -> dict[str, Any]:
-    """One batch size of :func:`throughput`."""
+def _batched_ours(cfg: Any) -> Any:
+    """nmp_jax on a batch: ``vmap`` of ``nj.simulate`` over the command amplitude and the
+    plant coefficient ``z1_z1`` of one built loop; per run ``(ISE sum, status)``."""
     import equinox as eqx
     import jax
-    import jax.numpy as jnp
 
     import nmp_jax as nj
-
-    d = B.LoopData.from_loop(loop)
-    p = B.scan_params(d, dtype)
-    K = _intervals_for(batch, params["steps"])
-    t1 = K * sc.sample_period
-    cfg = dataclasses.replace(sc.simulation, t1=t1, save_every=K)
-    amps = jnp.linspace(0.5, 2.0, batch, dtype=dtype)
-    z11 = jnp.linspace(0.8, 1.0, batch, dtype=dtype)
 
     @eqx.filter_jit
     def ours(loop, amps, z11):
@@ -425,6 +415,25 @@ def _throughput_row(
 
         return jax.vmap(one)(amps, z11)
 
+    return ours
+
+
+def _throughput_row(
+    sc: Any, loop: Any, batch: int, params: dict[str, Any], dtype: Any
+) -> dict[str, Any]:
+    """One batch size of :func:`throughput`."""
+    import jax
+    import jax.numpy as jnp
+
+    d = B.LoopData.from_loop(loop)
+    p = B.scan_params(d, dtype)
+    K = _intervals_for(batch, params["steps"])
+    t1 = K * sc.sample_period
+    cfg = dataclasses.replace(sc.simulation, t1=t1, save_every=K)
+    amps = jnp.linspace(0.5, 2.0, batch, dtype=dtype)
+    z11 = jnp.linspace(0.8, 1.0, batch, dtype=dtype)
+
+    ours = _batched_ours(cfg)
     sl = B.ScanLoop(d, t1, record=False)
 
     def scan_vmap(p, amps, z11):
@@ -490,12 +499,9 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
     the batch axis sharded over this process's devices (the parent sets the host device
     count): ``jax.jit`` partitions the ``vmap`` over a 1-D mesh, each device runs its
     share. Checked against the unsharded batch (same process) before it is timed."""
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    import nmp_jax as nj
 
     sc = example()
     loop = built(sc)
@@ -508,19 +514,12 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
         amps = jnp.linspace(0.5, 2.0, batch)
         z11 = jnp.linspace(0.8, 1.0, batch)
 
-        @eqx.filter_jit
-        def ours(loop, amps, z11, cfg=cfg):
-            def one(a, z):
-                lp = eqx.tree_at(lambda lp: (lp.command.amplitude, lp.plant.z1_z1), loop, (a, z))
-                return nj.simulate(lp, cfg).metrics.sum_e2
-
-            return jax.vmap(one)(amps, z11)
-
+        ours = _batched_ours(cfg)
         a_s, z_s = jax.device_put(amps, shard), jax.device_put(z11, shard)
         t0 = time.perf_counter()
-        e_sharded = np.asarray(block(ours(loop, a_s, z_s)))
+        e_sharded = np.asarray(block(ours(loop, a_s, z_s))[0])
         first = time.perf_counter() - t0
-        e_plain = np.asarray(block(ours(loop, amps, z11)))
+        e_plain = np.asarray(block(ours(loop, amps, z11))[0])
         rel = float(np.max(np.abs(e_sharded - e_plain) / np.maximum(np.abs(e_plain), 1e-30)))
         call = functools.partial(ours, loop, a_s, z_s)
         t = time_one(lambda call=call: block(call()), repeats=params["repeats"], warmup=0)
