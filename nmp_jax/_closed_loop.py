@@ -24,6 +24,7 @@ from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_pole
 from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
 from ._plant import AbstractPlant
+from ._sharding import auto_axes_when_explicit
 
 
 class LoopState(eqx.Module):
@@ -274,6 +275,7 @@ class ClosedLoop(eqx.Module):
         return checks
 
 
+@auto_axes_when_explicit
 def assemble(
     *,
     plant: AbstractPlant,

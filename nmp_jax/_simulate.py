@@ -28,6 +28,7 @@ from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, LoopState, Signals
 from ._lowered import lower
+from ._sharding import auto_axes_when_explicit
 from ._solvers import (
     ADAPTIVE_SOLVERS,
     SOLVERS,
@@ -406,6 +407,7 @@ def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
 
 
 @eqx.filter_jit
+@auto_axes_when_explicit
 def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result:
     """Simulate the closed loop from ``t = 0`` to ``config.t1``.
 

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from helpers import assert_same_runs
@@ -78,23 +79,51 @@ def test_draws_follow_the_perturbations(reference_sweep):
     np.testing.assert_allclose(float(nj.tracking_rms(r)), runs["nn_rms_error"][i], rtol=1e-10)
 
 
+def _explicit_batch(sc):
+    """A user's batch over a design parameter (the observer speed, so `assemble`'s
+    Lyapunov solve is batched too) and the command amplitude."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    speeds = float(sc.observer.speed) * jnp.linspace(0.8, 1.2, 4)
+    amps = jnp.linspace(0.5, 2.0, 4)
+    at = lambda q: (q.observer.speed, q.command.amplitude)
+    one = lambda s, a: nj.run(eqx.tree_at(at, sc, (s, a))).metrics.sum_e2
+    return one, speeds, amps
+
+
 def test_sharded_equals_unsharded(tmp_path, reference_sweep):
+    # one fresh process with 2 host devices for both: the sweep's own sharding, and a
+    # user's jit(vmap(run)) over a batch sharded on a mesh with explicit axes
+    # (`jax.make_mesh`'s default in recent jax), which needs `_sharding`
     script = tmp_path / "sharded.py"
     script.write_text(
         "import jax, numpy as np, sys\n"
         "jax.config.update('jax_enable_x64', True)\n"
         "assert len(jax.devices()) == 2, jax.devices()\n"
         f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
-        + "from test_sweep import short_scenario, PERTS\n"
+        + "from test_sweep import short_scenario, PERTS, _explicit_batch\n"
         "from nmp_jax._sweep import sweep\n"
         "r = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=6, progress=False)\n"
         "np.savez(sys.argv[1], **r.runs)\n"
+        "from jax.sharding import AxisType, NamedSharding, PartitionSpec as P\n"
+        "mesh = jax.make_mesh((2,), ('b',), axis_types=(AxisType.Explicit,))\n"
+        "one, speeds, amps = _explicit_batch(short_scenario(1.0))\n"
+        "with jax.set_mesh(mesh):\n"
+        "    args = jax.device_put((speeds, amps), NamedSharding(mesh, P('b')))\n"
+        "    e = jax.jit(jax.vmap(one))(*args)\n"
+        "    assert e.sharding.spec == P('b'), e.sharding\n"
+        "np.save(sys.argv[2], np.asarray(e))\n"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = tmp_path / "sharded.npz"
-    subprocess.run([sys.executable, str(script), str(out)], check=True, env=env, timeout=600)
+    out, explicit = tmp_path / "sharded.npz", tmp_path / "explicit.npy"
+    subprocess.run(
+        [sys.executable, str(script), str(out), str(explicit)], check=True, env=env, timeout=600
+    )
     with np.load(out) as f:
         assert_same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
+    one, speeds, amps = _explicit_batch(short_scenario(1.0))
+    np.testing.assert_allclose(np.load(explicit), jax.vmap(one)(speeds, amps), rtol=1e-12)
 
 
 MULTI_PROCESS = """
