@@ -252,7 +252,9 @@ class Objective(eqx.Module):
     """What is minimised: the loss of the scenario, or a robust loss over a batch.
 
     A pytree: its arrays (the scenario's numbers) are traced, the rest is static, so
-    objectives that differ only in numbers share one compiled gradient.
+    objectives that differ only in numbers share one compiled gradient. Holding arrays,
+    it is not hashable: compile it with ``eqx.filter_jit(objective)`` or pass it as an
+    argument of the jitted function, not as ``jax.jit(objective)``.
 
     Parameters
     ----------
