@@ -166,6 +166,31 @@ def test_cli_subprocess_exit_status_and_no_traceback(tmp_path):
     )
 
 
+def test_cli_reproduce_writes_the_figures_and_metrics(tmp_path, capsys):
+    # the main job end to end, on a short horizon: each run's RMS in metrics.json against
+    # the RMS of the recorded trajectory (every sample, the run simulated again here)
+    cfg, out = tmp_path / "short.toml", tmp_path / "repro"
+    cfg.write_text(to_toml({"simulation": {"t1": 2.0}, "network": {"hidden": 4}}))
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(out)]) == 0
+    for fig in ("fig2.png", "fig3.png", "fig_observers.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+    summary = json.loads((out / "metrics.json").read_text())
+    sc = nj.load_scenario(cfg)
+    runs = {"nominal": nj.run(nj.nominal_scenario(sc)), "nn_known_input": nj.run(sc)}
+    for name, r in runs.items():
+        e = np.asarray(r.y_ref) - np.asarray(r.y)
+        m = summary["runs"][name]
+        assert m["status"] == "finished"
+        np.testing.assert_allclose(m["rms_error"], np.sqrt(np.mean(e**2)), rtol=1e-10)
+        np.testing.assert_allclose(m["max_error"], np.max(np.abs(e)), rtol=1e-12)
+    assert set(summary["runs"]) == {
+        "nominal", "compensator_only", "nn_known_input", "nn_known_input_no_compensator",
+        "nn_printed", "nn_printed_no_compensator",
+    }  # fmt: skip
+    assert set(summary["adaptation_passivity"]) == {"known_input", "printed"}
+    assert "RMS |y_ref - y|" in capsys.readouterr().out
+
+
 def _fresh_process(code: str, args: list[str], drop: tuple[str, ...], **env: str):
     """Run ``code`` in a new interpreter (JAX not started), without the variables
     ``drop`` and with ``env``; its stdout split into words, and its stderr."""

@@ -105,9 +105,9 @@ def _fgk(t1):
 
 
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
-    # 300 samples, the last 299 steps in the inner scan: 7 blocks (6 of 43 steps, one
-    # of 41), "auto" (18 blocks),
-    # treeverse with 7 checkpoints, all against plain reverse mode; then XLA's
+    # 300 samples, the last 299 steps in the inner scan: "auto" (18 blocks: 17 of 17
+    # steps and a shorter last one of 10, the remainder path an integer count takes
+    # too) and treeverse with 7 checkpoints, against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
     # carries, 3x (the rest of the temporaries does not grow)
@@ -119,7 +119,7 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     plain, theta = compiled(3.0, None)
     loss0, g0 = plain(theta)
     auto = compiled(3.0, "auto")[0]
-    for c in (compiled(3.0, 7)[0], auto, compiled(3.0, 7, "treeverse")[0]):
+    for c in (auto, compiled(3.0, 7, "treeverse")[0]):
         loss, g = c(theta)
         np.testing.assert_allclose(float(loss), float(loss0), rtol=1e-13)
         for k in g:
