@@ -2,6 +2,7 @@
 Hovakimyan, Yang and Calise (IEEE CDC 2002) for non-minimum-phase nonlinear plants."""
 
 from ._analysis import adaptation_frequency_response as adaptation_frequency_response
+from ._batch import chunked_vmap as chunked_vmap
 from ._buffer import RingBuffer as RingBuffer
 from ._closed_loop import ClosedLoop as ClosedLoop
 from ._closed_loop import LoopState as LoopState
