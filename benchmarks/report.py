@@ -60,6 +60,15 @@ def _row(tp: dict[str, Any] | None, batch: int) -> dict[str, Any] | None:
     return next((r for r in tp["rows"] if r["batch"] == batch), None)
 
 
+def _ours_rate(row: dict[str, Any]) -> float:
+    """Our faster batched path's steps/s: ``vmap``, or ``chunked_vmap`` where measured."""
+    return max(row[n]["steps_per_s"] for n in ("nmp_jax", "nmp_jax_chunked") if n in row)
+
+
+def _sharded_rate(row: dict[str, Any]) -> float:
+    return max(row["steps_per_s"], row.get("chunked", {}).get("steps_per_s", 0.0))
+
+
 def _best_scan(row: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     names = [n for n in ("lax_scan_vmap", "lax_scan_batch_last") if n in row]
     best = min(names, key=lambda n: row[n]["median_s"])
@@ -123,28 +132,35 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     r = _row(tp64, 1024)
     rate = r["nmp_jax"]["steps_per_s"] if r else None
     one_rate = one["throughput"].get(1024, {}).get("nmp_jax") if one else None
+    c_rate = r["nmp_jax_chunked"]["steps_per_s"] if r and "nmp_jax_chunked" in r else None
     shd = res.get("throughput_sharded")
     sr = _row(shd, 1024)
     s_rate = sr["steps_per_s"] if sr else None
+    sc_rate = sr["chunked"]["steps_per_s"] if sr and "chunked" in sr else None
     add(
         "batch 1024 float64 >= 5 million simulated steps/s",
         (f"{_fmt(rate)} steps/s" if rate else "not measured")
         + (f"; one pool thread: {_fmt(one_rate)}" if one_rate else "")
-        + (f"; sharded over {shd['devices']} host devices: {_fmt(s_rate)}" if s_rate else ""),
-        any(v is not None and v >= 5e6 for v in (rate, one_rate, s_rate)) if rate else None,
+        + (f"; chunked_vmap (256): {_fmt(c_rate)}" if c_rate else "")
+        + (f"; sharded over {shd['devices']} host devices: {_fmt(s_rate)}" if s_rate else "")
+        + (f", chunked: {_fmt(sc_rate)}" if sc_rate else ""),
+        any(v is not None and v >= 5e6 for v in (rate, one_rate, c_rate, s_rate, sc_rate))
+        if rate
+        else None,
     )
     if tp64 and numpy_rate:
         big = [row for row in tp64["rows"] if row["batch"] >= 1024]
         if big:
-            best = max(big, key=lambda row: row["nmp_jax"]["steps_per_s"])
-            x = best["nmp_jax"]["steps_per_s"] / numpy_rate
+            best = max(big, key=_ours_rate)
+            x = _ours_rate(best) / numpy_rate
             at1024 = _row(tp64, 1024)
-            x1024 = at1024["nmp_jax"]["steps_per_s"] / numpy_rate if at1024 else None
+            x1024 = _ours_rate(at1024) / numpy_rate if at1024 else None
             sharded = [r for r in (shd or {}).get("rows", []) if r["batch"] >= 1024]
-            xs = max((r["steps_per_s"] for r in sharded), default=0.0) / numpy_rate
+            xs = max((_sharded_rate(r) for r in sharded), default=0.0) / numpy_rate
             add(
                 ">= 1000x the NumPy loop per simulated step at batch >= 1024",
-                f"{_fmt(x1024)}x at batch 1024; best {_fmt(x)}x (batch {best['batch']})"
+                f"{_fmt(x1024)}x at batch 1024 (the faster of vmap and chunked_vmap); best "
+                f"{_fmt(x)}x (batch {best['batch']})"
                 + (
                     f"; sharded over {shd['devices']} host devices: best {_fmt(xs)}x"
                     if sharded
@@ -379,22 +395,23 @@ def markdown(res: dict[str, Any]) -> str:
         for tp in (t64, t32):
             r = _row(tp, b)
             if r is None:
-                row += ["-", "-", "-"] + (["-"] if tp is t64 else [])
+                row += ["-", "-", "-"] + (["-", "-"] if tp is t64 else [])
                 continue
             name, sc = _best_scan(r)
             ratio = r["nmp_jax"]["median_s"] / sc["median_s"]
-            row += [
-                _fmt(r["nmp_jax"]["steps_per_s"]),
-                f"{_fmt(sc['steps_per_s'])} ({name.replace('lax_scan_', '')})",
-                _fmt(ratio),
-            ]
+            row.append(_fmt(r["nmp_jax"]["steps_per_s"]))
             if tp is t64:
-                row.append(_fmt(r["nmp_jax"]["steps_per_s"] / numpy_rate) if numpy_rate else "-")
+                ch = r.get("nmp_jax_chunked")
+                row.append(_fmt(ch["steps_per_s"]) if ch else "-")
+            row += [f"{_fmt(sc['steps_per_s'])} ({name.replace('lax_scan_', '')})", _fmt(ratio)]
+            if tp is t64:
+                row.append(_fmt(_ours_rate(r) / numpy_rate) if numpy_rate else "-")
         rows.append(row)
     L += _table(
         [
             "batch",
             "f64 ours",
+            "f64 ours, chunked",
             "f64 scan",
             "f64 ours/scan",
             "f64 x NumPy",
@@ -403,6 +420,12 @@ def markdown(res: dict[str, Any]) -> str:
             "f32 ours/scan",
         ],
         rows,
+    )
+    L.append("")
+    L.append(
+        "`chunked` = `nj.chunked_vmap(one, chunk_size=256)`: the same batch a `lax.map` over "
+        "strided chunks of 256 runs, each a `vmap`, so each chunk's arrays stay in cache "
+        "(batches >= 512); `x NumPy` uses the faster of the two."
     )
     L.append("")
     comp = []
@@ -429,20 +452,32 @@ def markdown(res: dict[str, Any]) -> str:
         for r in shd["rows"]:
             one = _row(t64, r["batch"])
             rate1 = one["nmp_jax"]["steps_per_s"] if one else None
+            ch = r.get("chunked")
             rows.append([
                 f"{r['batch']:,}", _fmt(r["steps_per_s"]),
+                _fmt(ch["steps_per_s"]) if ch else "-",
                 _fmt(r["steps_per_s"] / rate1) if rate1 else "-",
-                _fmt(r["steps_per_s"] / numpy_rate) if numpy_rate else "-",
-                _fmt(r["agreement_rel_sum_e2"]) + (" ok" if r["agrees"] else " **DISAGREES**"),
+                _fmt(_sharded_rate(r) / numpy_rate) if numpy_rate else "-",
+                "; ".join(
+                    _fmt(x["agreement_rel_sum_e2"]) + (" ok" if x["agrees"] else " **DISAGREES**")
+                    for x in (r, ch) if x
+                ),
             ])  # fmt: skip
+        per = shd.get("chunk_per_device", 256)
         L += _table(
-            ["batch", "steps/s", "vs one device", "x NumPy", "vs unsharded (rel. ISE)"], rows
-        )
+            [
+                "batch", "steps/s (vmap)", f"steps/s (chunked, {per}/device)",
+                "vmap vs one device", "x NumPy", "vs unsharded (rel. ISE: vmap; chunked)",
+            ],
+            rows,
+        )  # fmt: skip
         L.append("")
         L.append(
             "`XLA_FLAGS=--xla_force_host_platform_device_count=2`; the batch axis of the same "
             "`jit(vmap(simulate))` sharded over a 1-D mesh, so each device runs its share on "
-            "its own thread (medians; `vs one device` against the table above)."
+            "its own thread (medians; `vs one device` against the table above). `chunked`: "
+            f"`chunked_vmap` with {per} runs per device in a chunk (batches >= {2 * per * shd['devices']}), "
+            "whose strided chunks keep the sharding; `x NumPy` uses the faster."
         )
         L.append("")
 
@@ -695,6 +730,10 @@ def plot_throughput(res: dict[str, Any], path: Path) -> None:
             color="C0",
             label=f"nmp_jax {dt}",
         )
+        ch = [r for r in tp["rows"] if "nmp_jax_chunked" in r]
+        if ch:
+            ax.plot([r["batch"] for r in ch], [r["nmp_jax_chunked"]["steps_per_s"] for r in ch],
+                    styles[dt], marker="^", color="C3", label=f"nmp_jax chunked_vmap {dt}")  # fmt: skip
         for name, color in (("lax_scan_vmap", "C1"), ("lax_scan_batch_last", "C2")):
             if all(name in r for r in tp["rows"]):
                 ax.plot(bs, [r[name]["steps_per_s"] for r in tp["rows"]], styles[dt], marker="s", color=color,

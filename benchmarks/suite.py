@@ -398,13 +398,21 @@ def _intervals_for(batch: int, steps: int) -> int:
     return int(min(9000, max(100, math.ceil(steps / batch / 100) * 100)))
 
 
-def _batched_ours(cfg: Any) -> Any:
+#: runs per device in a chunk of ``nj.chunked_vmap`` (the fastest measured here)
+CHUNK = 256
+
+
+def _batched_ours(cfg: Any, chunk_size: int | None = None) -> Any:
     """nmp_jax on a batch: ``vmap`` of ``nj.simulate`` over the command amplitude and the
-    plant coefficient ``z1_z1`` of one built loop; per run ``(ISE sum, status)``."""
+    plant coefficient ``z1_z1`` of one built loop (``nj.chunked_vmap`` with
+    ``chunk_size``); per run ``(ISE sum, status)``."""
     import equinox as eqx
     import jax
 
     import nmp_jax as nj
+
+    batched = jax.vmap if chunk_size is None else nj.chunked_vmap
+    kw = {} if chunk_size is None else {"chunk_size": chunk_size}
 
     @eqx.filter_jit
     def ours(loop, amps, z11):
@@ -413,7 +421,7 @@ def _batched_ours(cfg: Any) -> Any:
             r = nj.simulate(lp, cfg)
             return r.metrics.sum_e2, r.status
 
-        return jax.vmap(one)(amps, z11)
+        return batched(one, **kw)(amps, z11)
 
     return ours
 
@@ -445,6 +453,9 @@ def _throughput_row(
         "nmp_jax": lambda: block(ours(loop, amps, z11)),
         "lax_scan_vmap": lambda: block(scan_v(p, amps, z11)),
     }
+    if batch >= 2 * CHUNK:
+        chunked = _batched_ours(cfg, CHUNK)
+        fns["nmp_jax_chunked"] = lambda: block(chunked(loop, amps, z11))
     if params.get("batch_last"):
         scan_l = jax.jit(lambda p, a, z: sl.batched(p, a, z)["sum_e2"])
         fns["lax_scan_batch_last"] = lambda: block(scan_l(p, amps, z11))
@@ -458,7 +469,7 @@ def _throughput_row(
     rel = 0.0
     for name in fns:
         if name != "nmp_jax":
-            e = np.asarray(outs[name], float)
+            e = np.asarray(outs[name][0] if name == "nmp_jax_chunked" else outs[name], float)
             rel = max(rel, float(np.max(np.abs(e_ours - e) / np.maximum(np.abs(e), 1e-30))))
     # float32: two programs with another order of operations drift apart by roundoff
     # over thousands of steps (measured: up to ~0.7 % in the ISE)
@@ -521,15 +532,32 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
         first = time.perf_counter() - t0
         e_plain = np.asarray(block(ours(loop, amps, z11))[0])
         rel = float(np.max(np.abs(e_sharded - e_plain) / np.maximum(np.abs(e_plain), 1e-30)))
-        call = functools.partial(ours, loop, a_s, z_s)
-        t = time_one(lambda call=call: block(call()), repeats=params["repeats"], warmup=0)
-        j = t.to_json()
-        rows.append({
+        fns = {"sharded": functools.partial(ours, loop, a_s, z_s)}
+        # chunks of CHUNK runs per device, strided so that each stays sharded
+        chunk = CHUNK * len(jax.devices())
+        if batch >= 2 * chunk:
+            chunked = _batched_ours(cfg, chunk)
+            e_chunked = np.asarray(block(chunked(loop, a_s, z_s))[0])
+            rel_c = float(np.max(np.abs(e_chunked - e_plain) / np.abs(e_plain)))
+            fns["chunked"] = functools.partial(chunked, loop, a_s, z_s)
+        t = time_interleaved(
+            {k: (lambda f=f: block(f())) for k, f in fns.items()}, repeats=params["repeats"],
+            warmup=0,
+        )  # fmt: skip
+        row = {
             "batch": batch, "intervals": K, "steps_per_call": batch * K,
             "agreement_rel_sum_e2": rel, "agreement_tolerance": 1e-12, "agrees": rel <= 1e-12,
-            "first_call_s": first, "steps_per_s": batch * K / t.median, **j,
-        })  # fmt: skip
-    return {"devices": len(jax.devices()), "rows": rows}
+            "first_call_s": first, "steps_per_s": batch * K / t["sharded"].median,
+            **t["sharded"].to_json(),
+        }  # fmt: skip
+        if "chunked" in t:
+            row["chunked"] = {
+                "chunk_size": chunk, "steps_per_s": batch * K / t["chunked"].median,
+                "agreement_rel_sum_e2": rel_c, "agrees": rel_c <= 1e-12,
+                **t["chunked"].to_json(),
+            }  # fmt: skip
+        rows.append(row)
+    return {"devices": len(jax.devices()), "chunk_per_device": CHUNK, "rows": rows}
 
 
 # -- 4. gradient cost ----------------------------------------------------------------------
