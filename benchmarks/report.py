@@ -477,7 +477,9 @@ def markdown(res: dict[str, Any]) -> str:
             "`jit(vmap(simulate))` sharded over a 1-D mesh, so each device runs its share on "
             "its own thread (medians; `vs one device` against the table above). `chunked`: "
             f"`chunked_vmap` with {per} runs per device in a chunk (batches >= {2 * per * shd['devices']}), "
-            "whose strided chunks keep the sharding; `x NumPy` uses the faster."
+            "whose strided chunks keep the sharding; `x NumPy` uses the faster. Agreement with the "
+            "unsharded `vmap`: sharded `vmap` bit for bit (tolerance 1e-12); chunked to 1e-9, as "
+            "against the scan (another vectorisation, whose roundoff grows over the run)."
         )
         L.append("")
 

@@ -553,7 +553,9 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
         if "chunked" in t:
             row["chunked"] = {
                 "chunk_size": chunk, "steps_per_s": batch * K / t["chunked"].median,
-                "agreement_rel_sum_e2": rel_c, "agrees": rel_c <= 1e-12,
+                # not bit for bit (another vectorisation): the scan's tolerance
+                "agreement_rel_sum_e2": rel_c, "agreement_tolerance": 1e-9,
+                "agrees": rel_c <= 1e-9,
                 **t["chunked"].to_json(),
             }  # fmt: skip
         rows.append(row)
