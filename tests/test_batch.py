@@ -56,19 +56,19 @@ def test_chunked_vmap_layout_against_numpy(batch, chunk):
     assert out["name"] == "run"
 
 
-def test_chunked_vmap_gradient_equals_vmap_gradient(loop):
-    # two chunks of two, no tail: one copy of the simulation in each compiled gradient
-    amps = jnp.linspace(0.5, 2.0, 4)
+def test_chunked_vmap_gradients_against_closed_form():
+    # 3 chunks of 4 and a tail of 1: the gradient of a shared parameter sums over every
+    # run, and each run's own input gets its own derivative back, in order
+    a = np.linspace(0.1, 2.0, 13)
+    theta = 0.7
+    f = lambda x, th: jnp.sin(th * x) * x
 
-    def loss(F, batched):
-        r = batched(lambda a: _one(loop, a, F))(amps)
-        return jnp.sum(r.metrics.sum_e2)
+    def loss(th, x):
+        return jnp.sum(nj.chunked_vmap(lambda xi: f(xi, th), chunk_size=4)(x))
 
-    grad = jax.jit(jax.grad(loss), static_argnums=1)
-    g_chunked = grad(jnp.asarray(10.0), lambda f: nj.chunked_vmap(f, chunk_size=2))
-    g_vmap = grad(jnp.asarray(10.0), jax.vmap)
-    assert float(g_vmap) != 0.0
-    np.testing.assert_allclose(float(g_chunked), float(g_vmap), rtol=1e-10)
+    g_th, g_x = jax.jit(jax.grad(loss, argnums=(0, 1)))(theta, jnp.asarray(a))
+    np.testing.assert_allclose(float(g_th), np.sum(np.cos(theta * a) * a**2), rtol=1e-13)
+    np.testing.assert_allclose(g_x, np.cos(theta * a) * theta * a + np.sin(theta * a), rtol=1e-13)
 
 
 @pytest.mark.parametrize("bad", [0, -3, True, 2.5, "8"])

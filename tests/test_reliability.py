@@ -8,6 +8,7 @@ The figures the README quotes are the sizes of the tables and the example counts
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.resources
 import json
 import os
@@ -176,7 +177,10 @@ def test_cli_reproduce_writes_the_figures_and_metrics(tmp_path, capsys):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
     summary = json.loads((out / "metrics.json").read_text())
     sc = nj.load_scenario(cfg)
-    runs = {"nominal": nj.run(nj.nominal_scenario(sc)), "nn_known_input": nj.run(sc)}
+    # Fig. 2's "without NN": the linear controller alone (no NN, no compensator); the
+    # same structures as the command's runs, so their compiled programs are reused
+    alone = dataclasses.replace(sc, compensator=dataclasses.replace(sc.compensator, enabled=False))
+    runs = {"nominal": nj.run(alone, network_enabled=False), "nn_known_input": nj.run(sc)}
     for name, r in runs.items():
         e = np.asarray(r.y_ref) - np.asarray(r.y)
         m = summary["runs"][name]
