@@ -94,8 +94,9 @@ def _explicit_batch(sc):
 
 def test_sharded_equals_unsharded(tmp_path, reference_sweep):
     # one fresh process with 2 host devices for both: the sweep's own sharding, and a
-    # user's jit(vmap(run)) and chunked_vmap over a batch sharded on a mesh with
-    # explicit axes (`jax.make_mesh`'s default in recent jax), which needs `_sharding`
+    # user's batch sharded on a mesh with explicit axes (`jax.make_mesh`'s default in
+    # recent jax), which needs `_sharding`: chunked_vmap, whose chunks are each a vmap
+    # of the sharded runs, so one compile covers both
     script = tmp_path / "sharded.py"
     script.write_text(
         "import jax, numpy as np, sys\n"
@@ -112,10 +113,9 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
         "one, speeds, amps = _explicit_batch(short_scenario(1.0))\n"
         "with jax.set_mesh(mesh):\n"
         "    args = jax.device_put((speeds, amps), NamedSharding(mesh, P('b')))\n"
-        "    e = jax.jit(jax.vmap(one))(*args)\n"
         "    c = jax.jit(nj.chunked_vmap(one, chunk_size=2))(*args)\n"
-        "    assert e.sharding.spec == c.sharding.spec == P('b'), (e.sharding, c.sharding)\n"
-        "np.save(sys.argv[2], np.stack([e, c]))\n"
+        "    assert c.sharding.spec == P('b'), c.sharding\n"
+        "np.save(sys.argv[2], np.asarray(c))\n"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     out, explicit = tmp_path / "sharded.npz", tmp_path / "explicit.npy"
@@ -125,10 +125,7 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
     with np.load(out) as f:
         assert_same_runs(dict(f), reference_sweep.runs, rtol=1e-12)
     one, speeds, amps = _explicit_batch(short_scenario(1.0))
-    # vmap, and chunked_vmap's strided chunks of the sharded batch
-    ref = jax.vmap(one)(speeds, amps)
-    for got in np.load(explicit):
-        np.testing.assert_allclose(got, ref, rtol=1e-12)
+    np.testing.assert_allclose(np.load(explicit), jax.vmap(one)(speeds, amps), rtol=1e-12)
 
 
 MULTI_PROCESS = """
