@@ -2,7 +2,7 @@
 
 A vmapped step works on ``(batch, n)`` arrays. Past a few hundred runs per device they
 leave the core's cache, and every pass over them goes to slower memory: measured here
-(2 MiB L2 per core), batch 1,024 on one device ran at 0.6-0.8x the steps/s of batch 256.
+(2 MiB L2 per core), batch 1,024 on one device ran at about 0.6x the steps/s of batch 256.
 Scanning over chunks keeps each chunk's arrays in cache. The chunks are strided
 (chunk ``j`` holds runs ``j, j + m, j + 2m, ...``), so a batch sharded over devices stays
 sharded chunk by chunk, with no communication; ``lax.map(..., batch_size=...)`` takes
@@ -25,12 +25,11 @@ def chunked_vmap(fun: Callable[..., Any], *, chunk_size: int) -> Callable[..., A
     """``eqx.filter_vmap(fun)``, evaluated ``chunk_size`` runs at a time.
 
     The same results as ``eqx.filter_vmap(fun)`` (``jax.vmap`` over the array leaves)
-    to roundoff (not bit for bit: XLA vectorises
-    a chunk differently from the whole batch), jit-compatible and differentiable (a
-    ``lax.map`` over the chunks). Every array leaf of the arguments carries the batch on
-    axis 0 (close over what is shared, e.g. with ``functools.partial``); other leaves
-    are passed as they are. The outputs' arrays carry the batch on axis 0; their other
-    leaves are returned as they are.
+    to roundoff, not bit for bit (XLA vectorises a chunk differently from the whole
+    batch); jit-compatible and differentiable (a ``lax.map`` over the chunks). Every
+    array leaf of the arguments carries the batch on axis 0 (close over what is shared,
+    e.g. with ``functools.partial``); other leaves are passed as they are. The outputs'
+    arrays carry the batch on axis 0; their other leaves are returned as they are.
 
     Parameters
     ----------

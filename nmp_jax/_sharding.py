@@ -22,7 +22,7 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 
 def _is_explicit(mesh: Any) -> bool:
-    axis_type = getattr(jax.sharding, "AxisType", None)  # jax < 0.6: no explicit axes
+    axis_type = getattr(jax.sharding, "AxisType", None)  # older jax: no explicit axes
     types = getattr(mesh, "axis_types", ())
     return axis_type is not None and any(t == axis_type.Explicit for t in types)
 
