@@ -108,10 +108,10 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     # 300 samples, the last 299 steps in the inner scan: "auto" (18 blocks: 17 of 17
     # steps and a shorter last one of 10, the remainder path an integer count takes
     # too) and treeverse with 7 checkpoints, against plain reverse mode; then XLA's
-    # temporary buffers of the compiled "auto" gradient (compiled only) at a 9x
-    # horizon: 2 sqrt(steps) carries grow sqrt(9) = 3x, the rest not at all (measured
-    # 2.1x); a constant would give 1x, storing every step about 9x (the benchmarks'
-    # memory table)
+    # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
+    # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
+    # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.1x; a constant
+    # would give 1x)
     def compiled(t1, checkpoints, checkpointing="blocks"):
         sc, tun, theta = _fgk(t1)
         obj = Objective(sc, tun, WEIGHTS, checkpoints=checkpoints, checkpointing=checkpointing)
@@ -126,6 +126,7 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
         for k in g:
             np.testing.assert_allclose(g[k], g0[k], rtol=1e-10, atol=1e-15)
     temp = lambda c: c.memory_analysis().temp_size_in_bytes
+    assert 8.0 < temp(compiled(27.0, None)[0]) / temp(plain) < 9.5
     assert 1.5 < temp(compiled(27.0, "auto")[0]) / temp(auto) < 3.2
 
 
