@@ -141,12 +141,14 @@ def main(argv: list[str] | None = None) -> int:
         _save(out, "gradient", res["gradient"])
     if "memory" in only and s.mem_horizons:
         mem = []
-        for ck, scheme in s.mem_checkpoints:
+        for ck, scheme, *mode in s.mem_checkpoints:
+            mode = mode[0] if mode else "reverse"
             for t1 in s.mem_horizons:
                 _log(
-                    f"gradient memory t1 = {t1:g} s, checkpoints = {ck} {scheme} (fresh subprocess)"
+                    f"gradient memory t1 = {t1:g} s, checkpoints = {ck} {scheme}, {mode} mode "
+                    "(fresh subprocess)"
                 )
-                params = {"t1": t1, "checkpoints": ck, "checkpointing": scheme}
+                params = {"t1": t1, "checkpoints": ck, "checkpointing": scheme, "mode": mode}
                 mem.append(run_worker("gradient_memory", params, x64=True))
         res["memory"] = {"rows": mem}
         _save(out, "memory", res["memory"])

@@ -16,7 +16,10 @@ from .baselines import PYTHON_CONTROL_CANNOT_EXPRESS
 
 def ck_label(row: dict[str, Any]) -> str:
     """How a gradient row was checkpointed: ``-`` (every step stored), ``auto (blocks)``,
-    ``64 (treeverse)``. Rows from before the ``checkpointing`` option were treeverse."""
+    ``64 (treeverse)``, or ``forward mode``. Rows from before the ``checkpointing``
+    option were treeverse."""
+    if row.get("mode") == "forward":
+        return "forward mode"
     ck = row.get("checkpoints")
     if ck is None:
         return "-"
@@ -200,7 +203,8 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     mem = res.get("memory", {}).get("rows", [])
     schemes: dict[str, list] = {}
     for m in mem:
-        if m.get("checkpoints") is not None:
+        # every step stored grows linearly by construction: the bounded schemes only
+        if m.get("checkpoints") is not None or m.get("mode") == "forward":
             schemes.setdefault(ck_label(m), []).append(m)
     for label, rows in schemes.items():
         rows = sorted(rows, key=lambda m: m["t1"])

@@ -51,9 +51,10 @@ class Settings:
     throughput_repeats: int
     batch_last: bool  # also time the hand-written scan in the batch-last layout
     grad_t1: float
-    grad_cases: tuple[tuple[int, int | str | None, str], ...]  # (batch, checkpoints, scheme)
+    # (batch, checkpoints, scheme[, mode]); mode "reverse" unless "forward" is given
+    grad_cases: tuple[tuple, ...]
     mem_horizons: tuple[float, ...]
-    mem_checkpoints: tuple[tuple[int | str | None, str], ...]  # (checkpoints, scheme)
+    mem_checkpoints: tuple[tuple, ...]  # (checkpoints, scheme[, mode])
     sweep_t1: float
     sweep_chunk: int
     sweep_chunks: int
@@ -62,7 +63,7 @@ class Settings:
     nmp_xla_flops: bool  # XLA's cost analysis of nmp_jax's step (two more compiles)
     profile_batches: tuple[int, ...]  # kernel profiles at these batch sizes
     pool_batches: tuple[int, ...]  # the thread-pool comparison: batch sizes
-    pool_grad_cases: tuple[tuple[int, int | str | None, str], ...]  # and gradient cases
+    pool_grad_cases: tuple[tuple, ...]  # and gradient cases
     sharded_batches: tuple[int, ...]  # batch throughput sharded over 2 host devices
     pool_repeats: int  # alternating pairs of worker processes (default pool, one thread); 0: skip
 
@@ -85,11 +86,15 @@ class Settings:
             ivp_t1=5.0, batches=tuple(4**i for i in range(8)),
             batches_f32=tuple(4**i for i in range(8)), throughput_steps=1_000_000, throughput_repeats=3,
             batch_last=True, grad_t1=90.0,
-            grad_cases=((0, "auto", "blocks"), (64, "auto", "blocks"), (0, None, "blocks"), (64, None, "blocks"), (0, 64, "treeverse")),
-            mem_horizons=(90.0, 270.0, 900.0), mem_checkpoints=(("auto", "blocks"), (None, "blocks"), (64, "treeverse")), sweep_t1=90.0,
+            grad_cases=((0, "auto", "blocks"), (64, "auto", "blocks"), (0, None, "blocks"), (64, None, "blocks"), (0, 64, "treeverse"),
+                        (0, None, "blocks", "forward"), (64, None, "blocks", "forward")),
+            mem_horizons=(90.0, 270.0, 900.0),
+            mem_checkpoints=(("auto", "blocks"), (None, "blocks"), (64, "treeverse"), (None, "blocks", "forward")),
+            sweep_t1=90.0,
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024), pool_batches=(64, 1024),
-            pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks")),
+            pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks"),
+                             (64, None, "blocks", "forward")),
             pool_repeats=2, sharded_batches=(256, 1024, 4096, 16384),
         )  # fmt: skip
 
@@ -565,8 +570,11 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
 # -- 4. gradient cost ----------------------------------------------------------------------
 
 
-def _gradient_case(s: Settings, batch: int, ck: int | str | None, scheme: str) -> dict[str, Any]:
-    """One (batch, checkpoints, checkpointing) case of :func:`gradient_cost`."""
+def _gradient_case(
+    s: Settings, batch: int, ck: int | str | None, scheme: str, mode: str = "reverse"
+) -> dict[str, Any]:
+    """One (batch, checkpoints, checkpointing, mode) case of :func:`gradient_cost`
+    (forward mode ignores the checkpoints)."""
     import jax
 
     from nmp_jax import _tune as T
@@ -579,7 +587,7 @@ def _gradient_case(s: Settings, batch: int, ck: int | str | None, scheme: str) -
     )  # fmt: skip
     theta = T.initial_theta(sc, tun)
     fwd = jax.jit(lambda th: obj(th))
-    grad = jax.jit(lambda th: T.gradient(obj, th))
+    grad = jax.jit(lambda th: T.gradient(obj, th, mode=mode))
     # the forward pass is short and the machine shared: as many repeats as elsewhere
     t = time_interleaved(
         {"forward": lambda: block(fwd(theta)), "gradient": lambda: block(grad(theta))},
@@ -588,8 +596,8 @@ def _gradient_case(s: Settings, batch: int, ck: int | str | None, scheme: str) -
     loss, g = grad(theta)
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in g.values()))
     row = {
-        "batch": batch, "checkpoints": ck, "checkpointing": scheme, "t1": s.grad_t1,
-        "tunables": ["F", "G", "k"],
+        "batch": batch, "checkpoints": ck, "checkpointing": scheme, "mode": mode,
+        "t1": s.grad_t1, "tunables": ["F", "G", "k"],
         "loss": float(loss), "gradient_finite": finite,
         "forward": t["forward"].to_json(), "gradient": t["gradient"].to_json(),
         "ratio": t["gradient"].median / t["forward"].median,
@@ -614,15 +622,17 @@ def gradient_memory(params: dict[str, Any]) -> dict[str, Any]:
     from nmp_jax import _tune as T
 
     t1, ck, scheme = params["t1"], params["checkpoints"], params["checkpointing"]
+    mode = params.get("mode", "reverse")
     sc, tun = T.resolve_tunables(example(t1), ["F", "G", "k"])
     obj = T.Objective(sc, tuple(tun), checkpoints=ck, checkpointing=scheme)
     theta = T.initial_theta(sc, tun)
     rss_before = peak_rss_mib()
-    compiled = jax.jit(lambda th: T.gradient(obj, th)).lower(theta).compile()
+    compiled = jax.jit(lambda th: T.gradient(obj, th, mode=mode)).lower(theta).compile()
     rss_compiled = peak_rss_mib()
     timing = time_one(lambda: block(compiled(theta)), repeats=1, warmup=1)
     return {
-        "t1": t1, "checkpoints": ck, "checkpointing": scheme, "intervals": samples(sc),
+        "t1": t1, "checkpoints": ck, "checkpointing": scheme, "mode": mode,
+        "intervals": samples(sc),
         "rss_before_compile_mib": rss_before, "rss_after_compile_mib": rss_compiled,
         "rss_peak_mib": peak_rss_mib(), "xla": xla_memory(compiled),
         "gradient_s": timing.median,

@@ -352,8 +352,15 @@ def _reverse(objective, theta):
 @eqx.filter_jit
 def _forward(objective, theta):
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
-    f = lambda v: objective(unravel(v))
-    return f(flat), unravel(jax.jacfwd(f)(flat))
+
+    def f(v):
+        loss = objective(unravel(v))
+        return loss, loss
+
+    # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
+    # separate objective(theta) was not merged by XLA: 5.4x instead of 4.6x forward)
+    jac, loss = jax.jacfwd(f, has_aux=True)(flat)
+    return loss, unravel(jac)
 
 
 def gradient(
