@@ -344,13 +344,28 @@ def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
     return objective(theta)
 
 
-@eqx.filter_jit
-def _reverse(objective, theta):
-    return jax.value_and_grad(lambda th: objective(th))(theta)
+#: how :func:`gradient` and :func:`tune` differentiate
+MODES = ("reverse", "forward")
 
 
-@eqx.filter_jit
-def _forward(objective, theta):
+def _for_mode(objective: Objective, mode: str) -> Objective:
+    """``objective`` as ``mode`` differentiates it (forward mode stores nothing, so it
+    drops the checkpoints); a bad ``mode`` names itself."""
+    if mode not in MODES:
+        raise ValueError(f"`mode` must be one of {MODES}, got {mode!r}")
+    if mode == "reverse":
+        return objective
+    if objective.checkpoints is not None and objective.checkpointing == "treeverse":
+        raise ValueError(
+            "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
+            "Objective (treeverse has no forward-mode rule)"
+        )
+    return dataclasses.replace(objective, checkpoints=None)
+
+
+def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str):
+    if mode == "reverse":
+        return jax.value_and_grad(lambda th: objective(th))(theta)
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
 
     def f(v):
@@ -358,9 +373,12 @@ def _forward(objective, theta):
         return loss, loss
 
     # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
-    # separate objective(theta) was not merged by XLA: 5.4x instead of 4.6x forward)
+    # separate objective(theta) was not merged by XLA: 5.4x instead of 4.5x forward)
     jac, loss = jax.jacfwd(f, has_aux=True)(flat)
     return loss, unravel(jac)
+
+
+_gradient = eqx.filter_jit(_value_and_grad)
 
 
 def gradient(
@@ -369,17 +387,23 @@ def gradient(
     *,
     mode: Literal["reverse", "forward"] = "reverse",
 ):
-    """``(loss, d loss / d theta)``, jit-compiled. ``forward`` mode (for a handful of
-    parameters; its memory does not grow with the horizon) ignores the checkpoints,
-    except that treeverse checkpointing has no forward-mode rule."""
-    if mode == "reverse":
-        return _reverse(objective, theta)
-    if objective.checkpoints is not None and objective.checkpointing == "treeverse":
-        raise ValueError(
-            "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
-            "Objective (treeverse has no forward-mode rule)"
-        )
-    return _forward(dataclasses.replace(objective, checkpoints=None), theta)
+    """``(loss, d loss / d theta)``, jit-compiled.
+
+    Parameters
+    ----------
+    objective
+        The :class:`Objective`.
+    theta
+        The tuned parameters (:func:`initial_theta`).
+    mode
+        ``"reverse"`` (default): one backward pass whatever the number of parameters,
+        memory set by the objective's checkpoints. ``"forward"``: one tangent per
+        scalar in ``theta``, carried beside the simulation, so its memory does not grow
+        with the horizon and the checkpoints are not used (treeverse checkpointing has
+        no forward-mode rule: an error). Faster for a handful of parameters (``F, G,
+        k``, 90 s: see the README's benchmarks).
+    """
+    return _gradient(_for_mode(objective, mode), theta, mode)
 
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
@@ -393,8 +417,8 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
 
 
 @eqx.filter_jit
-def _tune_step(objective, optimizer, theta, opt_state):
-    loss, g = jax.value_and_grad(lambda th: objective(th))(theta)
+def _tune_step(objective, optimizer, theta, opt_state, mode):
+    loss, g = _value_and_grad(objective, theta, mode)
     # a diverged run has a finite loss by construction; guard the update anyway
     g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
     updates, opt_state = optimizer.update(g, opt_state, theta)
@@ -427,6 +451,7 @@ def tune(
     resume: bool = True,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    mode: Literal["reverse", "forward"] = "reverse",
 ) -> TuneResult:
     """Minimise ``objective`` with an optax optimiser.
 
@@ -453,6 +478,9 @@ def tune(
         A tqdm bar showing the loss.
     callback
         Called as ``callback(step, loss)`` after every step.
+    mode
+        How each step differentiates: ``"reverse"`` or ``"forward"``, as in
+        :func:`gradient`. The same steps either way, to roundoff.
 
     Returns
     -------
@@ -462,6 +490,7 @@ def tune(
     require_int("patience", patience, 1, optional=True)
     if not min_delta >= 0:
         raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
+    grad_objective = _for_mode(objective, mode)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
@@ -498,7 +527,7 @@ def tune(
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
 
     def step(theta, opt_state):
-        return _tune_step(objective, optimizer, theta, opt_state)
+        return _tune_step(grad_objective, optimizer, theta, opt_state, mode)
 
     bar = None
     if progress:

@@ -310,7 +310,7 @@ def cmd_tune(args) -> int:
     )  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report: dict = {"params": names}
+    report: dict = {"params": names, "mode": args.mode}
     if args.sensitivity:
         candidates = [a for a in ALIASES if a != "amplitude"]
         ok = []
@@ -330,7 +330,7 @@ def cmd_tune(args) -> int:
             print(f"  {k:22s} {v:.4g}")
     result = tune(
         objective, steps=args.steps, optimizer=optax.adam(args.lr), patience=args.patience,
-        out=out, resume=not args.no_resume, progress=not args.no_progress,
+        out=out, resume=not args.no_resume, progress=not args.no_progress, mode=args.mode,
     )  # fmt: skip
     # the final iterate, unless an earlier step had a lower training loss
     final_loss = float(value(objective, result.theta))
@@ -473,6 +473,13 @@ def make_parser() -> argparse.ArgumentParser:
         default="auto",
         help="reverse-mode checkpoints: auto (sqrt of the steps, as blocks), a number, "
         "or none (store every step)",
+    )
+    t.add_argument(
+        "--mode",
+        choices=("reverse", "forward"),
+        default="reverse",
+        help="how to differentiate: reverse (default), or forward (one tangent per tuned "
+        "number, memory flat in the horizon, no checkpoints; faster for a handful, e.g. F,G,k)",
     )
     t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
     t.add_argument(

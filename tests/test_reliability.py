@@ -22,6 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from helpers import (
     BAD_CONTROLLERS,
@@ -40,6 +41,7 @@ import nmp_jax as nj
 from nmp_jax import cli
 from nmp_jax._scenario import SCHEMA
 from nmp_jax._sweep import Perturbation, default_perturbations, sweep
+from nmp_jax._tune import Objective, resolve_tunables, tune
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = (importlib.resources.files("nmp_jax") / "examples" / "cdc2002.toml").read_text()
@@ -111,6 +113,7 @@ CLI_BAD_ARGS = [
     ("tune-alpha-zero", ["tune", "--config", "{cfg}", "--params", "F", "--robust", "cvar", "--alpha", "0", "--out", "{tmp}/t"], "alpha:"),
     ("tune-patience-zero", ["tune", "--config", "{cfg}", "--params", "F", "--patience", "0", "--out", "{tmp}/t"], "patience:"),
     ("tune-checkpoints-zero", ["tune", "--config", "{cfg}", "--params", "F", "--checkpoints", "0", "--out", "{tmp}/t"], "checkpoints"),
+    ("tune-mode-unknown", ["tune", "--config", "{cfg}", "--params", "F", "--mode", "sideways", "--out", "{tmp}/t"], "--mode"),
     ("not-a-number", ["sweep", "--config", "{cfg}", "--n", "many", "--out", "{tmp}/s"], "--n"),
     ("tune-weight-nan", ["tune", "--config", "{cfg}", "--params", "F", "--w-ise", "nan", "--out", "{tmp}/t"], "weights.ise"),
     ("sweep-file-bad-seed", ["sweep", "--config", "{cfg}", "--sweep", "{seed}", "--out", "{tmp}/s"], "sweep.seed"),
@@ -193,6 +196,38 @@ def test_cli_reproduce_writes_the_figures_and_metrics(tmp_path, capsys):
     }  # fmt: skip
     assert set(summary["adaptation_passivity"]) == {"known_input", "printed"}
     assert "RMS |y_ref - y|" in capsys.readouterr().out
+
+
+def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
+    # `nmp-jax tune` end to end, in forward mode, against the library's reverse-mode
+    # tuning of the same objective (the other differentiation); the tuned TOML holds
+    # the tuned gains, `nmp-jax simulate` accepts it, and the report's RMS is that run's
+    cfg, out = tmp_path / "short.toml", tmp_path / "tune"
+    cfg.write_text(to_toml({"simulation": {"t1": 2.0}, "network": {"hidden": 4}}))
+    argv = ["tune", "--config", str(cfg), "--params", "F,G,k", "--steps", "3", "--mode",
+            "forward", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    history = json.loads((out / "history.json").read_text())
+    report = json.loads((out / "report.json").read_text())
+    sc, tun = resolve_tunables(nj.load_scenario(cfg), ["F", "G", "k"])
+    ref = tune(Objective(sc, tuple(tun)), steps=3, optimizer=optax.adam(0.05), progress=False)
+    assert report["mode"] == "forward" and len(history["loss"]) == 3
+    np.testing.assert_allclose(history["loss"], ref.history["loss"], rtol=1e-10)
+    for k, v in ref.history["params"][-1].items():
+        np.testing.assert_allclose(history["params"][-1][k], v, rtol=1e-10)
+    tuned = nj.load_scenario(out / "tuned.toml")
+    assert set(report["tuned_params"]) == {"network.F", "network.G", "network.k"}
+    for path, v in report["tuned_params"].items():
+        np.testing.assert_allclose(float(getattr(tuned.network, path.split(".")[1])), v, rtol=1e-12)
+    assert report["tuned_params"] != report["initial_params"]
+    sim = tmp_path / "tuned.npz"
+    assert cli.main(["simulate", "--config", str(out / "tuned.toml"), "--out", str(sim)]) == 0
+    with np.load(sim) as r:
+        rms = np.sqrt(np.mean((r["y_ref"] - r["y"]) ** 2))
+    np.testing.assert_allclose(report["nominal_scenario_rms"]["tuned"], rms, rtol=1e-10)
+    for fig in ("loss.png", "responses.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+    capsys.readouterr()
 
 
 def _fresh_process(code: str, args: list[str], drop: tuple[str, ...], **env: str):

@@ -97,6 +97,9 @@ def test_forward_and_reverse_mode_agree(all_params):
         np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-8, atol=1e-12)
     with pytest.raises(ValueError, match="treeverse"):
         gradient(dataclasses.replace(obj, checkpointing="treeverse"), theta, mode="forward")
+    for bad in (lambda: gradient(obj, theta, mode="sideways"), lambda: tune(obj, mode="fwd")):
+        with pytest.raises(ValueError, match="`mode` must be one of"):
+            bad()
 
 
 def _fgk(t1):
