@@ -75,6 +75,7 @@ from ._tune import evaluate_heldout as evaluate_heldout
 from ._tune import gradient as gradient
 from ._tune import initial_theta as initial_theta
 from ._tune import loss_terms as loss_terms
+from ._tune import resolve_mode as resolve_mode
 from ._tune import resolve_tunables as resolve_tunables
 from ._tune import sensitivity as sensitivity
 from ._tune import tune as tune

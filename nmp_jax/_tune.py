@@ -118,6 +118,13 @@ class Tunable:
     transform: Literal["log", "cholesky", "identity"]
     shape: tuple[int, ...]
 
+    @property
+    def size(self) -> int:
+        """Scalars in ``theta`` (a Cholesky factor: its lower triangle)."""
+        if self.transform == "cholesky":
+            return self.shape[0] * (self.shape[0] + 1) // 2
+        return math.prod(self.shape)
+
     def to_theta(self, value: jax.Array) -> jax.Array:
         if self.transform == "log":
             return jnp.log(value)
@@ -345,14 +352,29 @@ def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
 
 
 #: how :func:`gradient` and :func:`tune` differentiate
-MODES = ("reverse", "forward")
+MODES = ("reverse", "forward", "auto")
+#: ``mode="auto"`` differentiates in forward mode up to this many tuned scalars. Measured
+#: (F, G, k, 90 s, batch 64, one pool thread): forward 4.5x the forward pass, reverse
+#: 6.6x (``auto`` blocks); each more tangent costs about 1.2 forward passes
+FORWARD_MAX_SCALARS = 4
+
+
+def resolve_mode(objective: Objective, mode: str) -> Literal["reverse", "forward"]:
+    """The mode ``mode`` stands for: ``"auto"`` is forward mode for at most
+    :data:`FORWARD_MAX_SCALARS` tuned scalars (and no treeverse checkpointing), else
+    reverse mode; a bad ``mode`` names itself."""
+    if mode not in MODES:
+        raise ValueError(f"`mode` must be one of {MODES}, got {mode!r}")
+    if mode != "auto":
+        return mode
+    treeverse = objective.checkpoints is not None and objective.checkpointing == "treeverse"
+    n = sum(t.size for t in objective.tunables)
+    return "forward" if n <= FORWARD_MAX_SCALARS and not treeverse else "reverse"
 
 
 def _for_mode(objective: Objective, mode: str) -> Objective:
-    """``objective`` as ``mode`` differentiates it (forward mode stores nothing, so it
-    drops the checkpoints); a bad ``mode`` names itself."""
-    if mode not in MODES:
-        raise ValueError(f"`mode` must be one of {MODES}, got {mode!r}")
+    """``objective`` as ``mode`` (resolved) differentiates it: forward mode stores
+    nothing, so it drops the checkpoints."""
     if mode == "reverse":
         return objective
     if objective.checkpoints is not None and objective.checkpointing == "treeverse":
@@ -385,7 +407,7 @@ def gradient(
     objective: Objective,
     theta: dict[str, jax.Array],
     *,
-    mode: Literal["reverse", "forward"] = "reverse",
+    mode: Literal["reverse", "forward", "auto"] = "reverse",
 ):
     """``(loss, d loss / d theta)``, jit-compiled.
 
@@ -401,8 +423,9 @@ def gradient(
         scalar in ``theta``, carried beside the simulation, so its memory does not grow
         with the horizon and the checkpoints are not used (treeverse checkpointing has
         no forward-mode rule: an error). Faster for a handful of parameters (``F, G,
-        k``, 90 s: see the README's benchmarks).
+        k``, 90 s: see the README's benchmarks). ``"auto"``: :func:`resolve_mode`.
     """
+    mode = resolve_mode(objective, mode)
     return _gradient(_for_mode(objective, mode), theta, mode)
 
 
@@ -438,6 +461,7 @@ class TuneResult:
     best_theta: dict[str, jax.Array]
     best_scenario: Scenario
     best_step: int
+    mode: Literal["reverse", "forward"] = "reverse"  # how the steps differentiated
 
 
 def tune(
@@ -451,7 +475,7 @@ def tune(
     resume: bool = True,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
-    mode: Literal["reverse", "forward"] = "reverse",
+    mode: Literal["reverse", "forward", "auto"] = "auto",
 ) -> TuneResult:
     """Minimise ``objective`` with an optax optimiser.
 
@@ -479,8 +503,10 @@ def tune(
     callback
         Called as ``callback(step, loss)`` after every step.
     mode
-        How each step differentiates: ``"reverse"`` or ``"forward"``, as in
-        :func:`gradient`. The same steps either way, to roundoff.
+        How each step differentiates: ``"reverse"``, ``"forward"`` or ``"auto"``
+        (default: forward mode for at most :data:`FORWARD_MAX_SCALARS` tuned scalars,
+        such as ``F, G, k``; see :func:`resolve_mode`), as in :func:`gradient`. The same
+        steps whichever it is, to roundoff.
 
     Returns
     -------
@@ -490,6 +516,7 @@ def tune(
     require_int("patience", patience, 1, optional=True)
     if not min_delta >= 0:
         raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
+    mode = resolve_mode(objective, mode)
     grad_objective = _for_mode(objective, mode)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     theta = initial_theta(objective.scenario, objective.tunables)
@@ -594,6 +621,7 @@ def tune(
         best_theta=best_theta,
         best_scenario=apply_theta(objective.scenario, objective.tunables, best_theta),
         best_step=best_step,
+        mode=mode,
     )
 
 

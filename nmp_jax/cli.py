@@ -310,7 +310,7 @@ def cmd_tune(args) -> int:
     )  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report: dict = {"params": names, "mode": args.mode}
+    report: dict = {"params": names}
     if args.sensitivity:
         candidates = [a for a in ALIASES if a != "amplitude"]
         ok = []
@@ -345,6 +345,7 @@ def cmd_tune(args) -> int:
         {"default": before, "tuned": after}, title="Before and after tuning"
     ).savefig(out / "responses.png", dpi=120)
     report |= {
+        "mode": result.mode,
         "initial_loss": result.history["loss"][0],
         "final_loss": final_loss,
         "chosen": "final iterate" if use_final else f"best step {result.best_step}",
@@ -476,10 +477,11 @@ def make_parser() -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--mode",
-        choices=("reverse", "forward"),
-        default="reverse",
-        help="how to differentiate: reverse (default), or forward (one tangent per tuned "
-        "number, memory flat in the horizon, no checkpoints; faster for a handful, e.g. F,G,k)",
+        choices=("auto", "reverse", "forward"),
+        default="auto",
+        help="how to differentiate: forward (one tangent per tuned number, memory flat in "
+        "the horizon, no checkpoints; faster for a handful, e.g. F,G,k), reverse, or auto "
+        "(default: forward for at most 4 tuned numbers)",
     )
     t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
     t.add_argument(

@@ -199,19 +199,21 @@ def test_cli_reproduce_writes_the_figures_and_metrics(tmp_path, capsys):
 
 
 def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
-    # `nmp-jax tune` end to end, in forward mode, against the library's reverse-mode
-    # tuning of the same objective (the other differentiation); the tuned TOML holds
-    # the tuned gains, `nmp-jax simulate` accepts it, and the report's RMS is that run's
+    # `nmp-jax tune` end to end (three tuned numbers: forward mode by default) against
+    # the library's reverse-mode tuning of the same objective (the other
+    # differentiation); the tuned TOML holds the tuned gains, `nmp-jax simulate` accepts
+    # it, and the report's RMS is that run's
     cfg, out = tmp_path / "short.toml", tmp_path / "tune"
     cfg.write_text(to_toml({"simulation": {"t1": 2.0}, "network": {"hidden": 4}}))
-    argv = ["tune", "--config", str(cfg), "--params", "F,G,k", "--steps", "3", "--mode",
-            "forward", "--no-progress", "--out", str(out)]  # fmt: skip
+    argv = ["tune", "--config", str(cfg), "--params", "F,G,k", "--steps", "3",
+            "--no-progress", "--out", str(out)]  # fmt: skip
     assert cli.main(argv) == 0
     history = json.loads((out / "history.json").read_text())
     report = json.loads((out / "report.json").read_text())
     sc, tun = resolve_tunables(nj.load_scenario(cfg), ["F", "G", "k"])
-    ref = tune(Objective(sc, tuple(tun)), steps=3, optimizer=optax.adam(0.05), progress=False)
-    assert report["mode"] == "forward" and len(history["loss"]) == 3
+    objective = Objective(sc, tuple(tun))
+    ref = tune(objective, steps=3, optimizer=optax.adam(0.05), progress=False, mode="reverse")
+    assert report["mode"] == "forward" and ref.mode == "reverse" and len(history["loss"]) == 3
     np.testing.assert_allclose(history["loss"], ref.history["loss"], rtol=1e-10)
     for k, v in ref.history["params"][-1].items():
         np.testing.assert_allclose(history["params"][-1][k], v, rtol=1e-10)

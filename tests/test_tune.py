@@ -13,12 +13,14 @@ import pytest
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation
 from nmp_jax._tune import (
+    FORWARD_MAX_SCALARS,
     LossWeights,
     Objective,
     cvar,
     evaluate_heldout,
     gradient,
     initial_theta,
+    resolve_mode,
     resolve_tunables,
     tune,
     value,
@@ -100,6 +102,23 @@ def test_forward_and_reverse_mode_agree(all_params):
     for bad in (lambda: gradient(obj, theta, mode="sideways"), lambda: tune(obj, mode="fwd")):
         with pytest.raises(ValueError, match="`mode` must be one of"):
             bad()
+
+
+def test_auto_mode_is_forward_for_a_handful_of_scalars(all_params):
+    obj, _, _, _ = all_params  # 11 tunables, Q among them
+    sc, tun, _ = _fgk(3.0)
+    fgk = Objective(sc, tun)
+    assert resolve_mode(fgk, "auto") == "forward"
+    assert (
+        resolve_mode(dataclasses.replace(fgk, checkpoints=4, checkpointing="treeverse"), "auto")
+        == "reverse"
+    )
+    assert resolve_mode(obj, "auto") == "reverse" and resolve_mode(obj, "forward") == "forward"
+    # a Cholesky factor counts its lower triangle: Q of an n x n observer error
+    (q,) = [t for t in obj.tunables if t.path == "Q"]
+    n = q.shape[0]
+    assert q.size == n * (n + 1) // 2 == np.size(initial_theta(obj.scenario, (q,))["Q"])
+    assert sum(t.size for t in obj.tunables) > FORWARD_MAX_SCALARS >= len(tun)
 
 
 def _fgk(t1):
