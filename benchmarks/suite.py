@@ -94,7 +94,7 @@ class Settings:
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024), pool_batches=(64, 1024),
             pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks"),
-                             (64, None, "blocks", "forward")),
+                             (0, None, "blocks", "forward"), (64, None, "blocks", "forward")),
             pool_repeats=2, sharded_batches=(256, 1024, 4096, 16384),
         )  # fmt: skip
 
