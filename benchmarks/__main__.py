@@ -141,8 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         _save(out, "gradient", res["gradient"])
     if "memory" in only and s.mem_horizons:
         mem = []
-        for ck, scheme, *mode in s.mem_checkpoints:
-            mode = mode[0] if mode else "reverse"
+        for ck, scheme, *rest in s.mem_checkpoints:
+            mode = rest[0] if rest else "reverse"
             for t1 in s.mem_horizons:
                 _log(
                     f"gradient memory t1 = {t1:g} s, checkpoints = {ck} {scheme}, {mode} mode "

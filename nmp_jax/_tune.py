@@ -285,7 +285,8 @@ class Objective(eqx.Module):
         Checkpoints of the reverse-mode pass: ``"auto"`` (default) takes
         ``ceil(sqrt(steps))`` blocks, the least memory the ``"blocks"`` scheme can give
         (``2 sqrt(steps)`` carries); an integer sets the number; ``None`` stores every
-        step (fastest, memory linear in the horizon).
+        step (fastest, memory linear in the horizon). Forward mode (:func:`gradient`,
+        :func:`tune`) stores nothing and does not use them.
     checkpointing
         ``"blocks"`` or ``"treeverse"``: see :class:`SimulationConfig`.
     """
@@ -359,17 +360,41 @@ MODES = ("reverse", "forward", "auto")
 FORWARD_MAX_SCALARS = 4
 
 
-def resolve_mode(objective: Objective, mode: str) -> Literal["reverse", "forward"]:
-    """The mode ``mode`` stands for: ``"auto"`` is forward mode for at most
-    :data:`FORWARD_MAX_SCALARS` tuned scalars (and no treeverse checkpointing), else
-    reverse mode; a bad ``mode`` names itself."""
+def _treeverse(objective: Objective) -> bool:
+    return objective.checkpoints is not None and objective.checkpointing == "treeverse"
+
+
+def resolve_mode(
+    objective: Objective, mode: Literal["reverse", "forward", "auto"]
+) -> Literal["reverse", "forward"]:
+    """The differentiation mode that ``mode`` stands for.
+
+    Parameters
+    ----------
+    objective
+        The :class:`Objective` to differentiate.
+    mode
+        ``"reverse"`` or ``"forward"`` (returned as they are), or ``"auto"``: forward
+        mode for at most :data:`FORWARD_MAX_SCALARS` tuned scalars, unless the
+        objective uses treeverse checkpointing (no forward-mode rule); reverse mode
+        otherwise. ``"auto"`` does not look at the checkpoints, which forward mode
+        does not use.
+
+    Returns
+    -------
+    ``"reverse"`` or ``"forward"``.
+
+    Raises
+    ------
+    ValueError
+        If ``mode`` is none of :data:`MODES` (the message names ``mode``).
+    """
     if mode not in MODES:
         raise ValueError(f"`mode` must be one of {MODES}, got {mode!r}")
     if mode != "auto":
         return mode
-    treeverse = objective.checkpoints is not None and objective.checkpointing == "treeverse"
     n = sum(t.size for t in objective.tunables)
-    return "forward" if n <= FORWARD_MAX_SCALARS and not treeverse else "reverse"
+    return "forward" if n <= FORWARD_MAX_SCALARS and not _treeverse(objective) else "reverse"
 
 
 def _for_mode(objective: Objective, mode: str) -> Objective:
@@ -377,7 +402,7 @@ def _for_mode(objective: Objective, mode: str) -> Objective:
     nothing, so it drops the checkpoints."""
     if mode == "reverse":
         return objective
-    if objective.checkpoints is not None and objective.checkpointing == "treeverse":
+    if _treeverse(objective):
         raise ValueError(
             "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
             "Objective (treeverse has no forward-mode rule)"
@@ -408,7 +433,7 @@ def gradient(
     theta: dict[str, jax.Array],
     *,
     mode: Literal["reverse", "forward", "auto"] = "reverse",
-):
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """``(loss, d loss / d theta)``, jit-compiled.
 
     Parameters
@@ -424,6 +449,10 @@ def gradient(
         with the horizon and the checkpoints are not used (treeverse checkpointing has
         no forward-mode rule: an error). Faster for a handful of parameters (``F, G,
         k``, 90 s: see the README's benchmarks). ``"auto"``: :func:`resolve_mode`.
+
+    Returns
+    -------
+    The loss (a scalar) and its gradient, a dict shaped like ``theta``.
     """
     mode = resolve_mode(objective, mode)
     return _gradient(_for_mode(objective, mode), theta, mode)
@@ -516,8 +545,7 @@ def tune(
     require_int("patience", patience, 1, optional=True)
     if not min_delta >= 0:
         raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
-    mode = resolve_mode(objective, mode)
-    grad_objective = _for_mode(objective, mode)
+    requested, mode = mode, resolve_mode(objective, mode)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
@@ -538,6 +566,16 @@ def tune(
                         "resume with the same parameters, or start afresh (no resume, "
                         "or another folder)",
                     )
+                # a resumed run keeps its mode, so that it continues bit for bit (files
+                # from before the mode was saved: reverse, the only mode then)
+                saved_mode = str(f["mode"]) if "mode" in f.files else "reverse"
+                if saved_mode != mode and requested != "auto":
+                    raise ScenarioError(
+                        "mode",
+                        f"{state_file} was tuned in {saved_mode} mode, not {mode}; resume "
+                        f"with mode {saved_mode!r} (or 'auto'), or start afresh",
+                    )
+                mode = saved_mode
                 flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
                 start = int(f["step"])
                 # the history travels in the same atomic file as theta, so a kill between
@@ -552,6 +590,7 @@ def tune(
                     "out", f"{state_file} was written by another optimiser; start afresh"
                 )
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
+    grad_objective = _for_mode(objective, mode)
 
     def step(theta, opt_state):
         return _tune_step(grad_objective, optimizer, theta, opt_state, mode)
@@ -588,6 +627,7 @@ def tune(
                 n_leaves=len(leaves),
                 history=np.asarray(json.dumps(history)),
                 params=np.asarray(json.dumps(paths)),
+                mode=np.asarray(mode),
                 **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
             )
             (out / "state.tmp.npz").replace(out / "state.npz")

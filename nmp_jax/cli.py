@@ -473,7 +473,7 @@ def make_parser() -> argparse.ArgumentParser:
         type=_checkpoints_arg,
         default="auto",
         help="reverse-mode checkpoints: auto (sqrt of the steps, as blocks), a number, "
-        "or none (store every step)",
+        "or none (store every step); forward mode does not use them",
     )
     t.add_argument(
         "--mode",
@@ -481,7 +481,8 @@ def make_parser() -> argparse.ArgumentParser:
         default="auto",
         help="how to differentiate: forward (one tangent per tuned number, memory flat in "
         "the horizon, no checkpoints; faster for a handful, e.g. F,G,k), reverse, or auto "
-        "(default: forward for at most 4 tuned numbers)",
+        "(default: forward up to nmp_jax._tune.FORWARD_MAX_SCALARS tuned numbers, and "
+        "no treeverse; a resumed run keeps its mode)",
     )
     t.add_argument("--heldout", type=int, default=0, help="evaluate on this many held-out draws")
     t.add_argument(

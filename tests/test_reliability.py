@@ -8,6 +8,7 @@ The figures the README quotes are the sizes of the tables and the example counts
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import importlib.resources
 import json
@@ -41,7 +42,7 @@ import nmp_jax as nj
 from nmp_jax import cli
 from nmp_jax._scenario import SCHEMA
 from nmp_jax._sweep import Perturbation, default_perturbations, sweep
-from nmp_jax._tune import Objective, resolve_tunables, tune
+from nmp_jax._tune import MODES, Objective, resolve_tunables, tune
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = (importlib.resources.files("nmp_jax") / "examples" / "cdc2002.toml").read_text()
@@ -229,7 +230,23 @@ def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
     np.testing.assert_allclose(report["nominal_scenario_rms"]["tuned"], rms, rtol=1e-10)
     for fig in ("loss.png", "responses.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+    # state.npz keeps the mode: resuming in another names `mode`, and "auto" resumes in
+    # the saved one (here made "reverse"; the run is finished, so no step is taken)
+    with pytest.raises(nj.ScenarioError) as info:
+        tune(objective, steps=3, optimizer=optax.adam(0.05), out=out, mode="reverse")
+    assert info.value.key == "mode" and "forward" in str(info.value)
+    with np.load(out / "state.npz") as f:
+        saved = dict(f)
+    np.savez(out / "state.npz", **(saved | {"mode": np.asarray("reverse")}))
+    again = tune(objective, steps=3, optimizer=optax.adam(0.05), out=out, progress=False)
+    assert again.mode == "reverse" and again.history["loss"] == history["loss"]
     capsys.readouterr()
+
+
+def test_cli_tune_modes_are_the_librarys():
+    sub = next(a for a in cli.make_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    (mode,) = [a for a in sub.choices["tune"]._actions if a.dest == "mode"]
+    assert set(mode.choices) == set(MODES) and mode.default == "auto"
 
 
 def _fresh_process(code: str, args: list[str], drop: tuple[str, ...], **env: str):

@@ -99,6 +99,11 @@ def test_forward_and_reverse_mode_agree(all_params):
         np.testing.assert_allclose(g_fwd[k], g_rev[k], rtol=1e-8, atol=1e-12)
     with pytest.raises(ValueError, match="treeverse"):
         gradient(dataclasses.replace(obj, checkpointing="treeverse"), theta, mode="forward")
+    # "auto" with 11 tunables is reverse mode: the fixture's compiled gradient
+    l_auto, g_auto = gradient(obj, theta, mode="auto")
+    assert float(l_auto) == float(l_rev)
+    for k in g_rev:
+        np.testing.assert_array_equal(g_auto[k], g_rev[k])
     for bad in (lambda: gradient(obj, theta, mode="sideways"), lambda: tune(obj, mode="fwd")):
         with pytest.raises(ValueError, match="`mode` must be one of"):
             bad()
@@ -113,12 +118,12 @@ def test_auto_mode_is_forward_for_a_handful_of_scalars(all_params):
         resolve_mode(dataclasses.replace(fgk, checkpoints=4, checkpointing="treeverse"), "auto")
         == "reverse"
     )
-    assert resolve_mode(obj, "auto") == "reverse" and resolve_mode(obj, "forward") == "forward"
+    assert resolve_mode(obj, "auto") == "reverse"
     # a Cholesky factor counts its lower triangle: Q of an n x n observer error
     (q,) = [t for t in obj.tunables if t.path == "Q"]
     n = q.shape[0]
     assert q.size == n * (n + 1) // 2 == np.size(initial_theta(obj.scenario, (q,))["Q"])
-    assert sum(t.size for t in obj.tunables) > FORWARD_MAX_SCALARS >= len(tun)
+    assert sum(t.size for t in obj.tunables) > FORWARD_MAX_SCALARS >= sum(t.size for t in tun)
 
 
 def _fgk(t1):
