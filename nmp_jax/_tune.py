@@ -481,7 +481,8 @@ def _tune_step(objective, optimizer, theta, opt_state, mode):
 @dataclasses.dataclass
 class TuneResult:
     """The final iterate (``scenario``, ``theta``), the best one seen (lowest training
-    loss: ``best_scenario``, ``best_theta`` at step ``best_step``) and the history."""
+    loss: ``best_scenario``, ``best_theta`` at step ``best_step``), the history, and the
+    mode the steps differentiated in (``"reverse"`` or ``"forward"``)."""
 
     scenario: Scenario
     theta: dict[str, jax.Array]
@@ -569,6 +570,8 @@ def tune(
                 # a resumed run keeps its mode, so that it continues bit for bit (files
                 # from before the mode was saved: reverse, the only mode then)
                 saved_mode = str(f["mode"]) if "mode" in f.files else "reverse"
+                if saved_mode not in ("reverse", "forward"):
+                    raise ScenarioError("out", f"{state_file} holds an unknown mode {saved_mode!r}")
                 if saved_mode != mode and requested != "auto":
                     raise ScenarioError(
                         "mode",

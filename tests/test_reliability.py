@@ -240,6 +240,10 @@ def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
     np.savez(out / "state.npz", **(saved | {"mode": np.asarray("reverse")}))
     again = tune(objective, steps=3, optimizer=optax.adam(0.05), out=out, progress=False)
     assert again.mode == "reverse" and again.history["loss"] == history["loss"]
+    np.savez(out / "state.npz", **(saved | {"mode": np.asarray("sideways")}))
+    with pytest.raises(nj.ScenarioError) as info:
+        tune(objective, steps=3, optimizer=optax.adam(0.05), out=out, progress=False)
+    assert info.value.key == "out" and "sideways" in str(info.value)
     capsys.readouterr()
 
 
