@@ -196,7 +196,7 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         cases = [(g["batch"], ck_label(g), "default pool", g["ratio"]) for g in grad]
         if one:
             cases += [(g["batch"], g["scheme"], "one pool thread", g["ratio"])
-                      for g in one["gradient"].values() if "batch" in g]  # fmt: skip
+                      for g in one["gradient"].values()]  # fmt: skip
         # a user picks the scheme and the pool: the best of each loss (one run, batch 64)
         best: dict[int, tuple] = {}
         for c in cases:
