@@ -20,6 +20,7 @@ from ._command import Command
 from ._compensator import Compensator, augmented_error_matrix
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
 from ._disturbance import Disturbance
+from ._fields import stack_scalars
 from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
 from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
@@ -141,7 +142,7 @@ class ClosedLoop(eqx.Module):
         """
         y_noise = self.disturbance.noise(k, u_before.dtype)
         y_k = self.plant.output(x.plant) + y_noise
-        buffer = buffer.push(jnp.stack([u_before, y_k]))
+        buffer = buffer.push(stack_scalars(u_before, y_k))
         r, n1, D = self.model.relative_degree, self.window, self.delay_steps
         eta = jnp.concatenate(
             [

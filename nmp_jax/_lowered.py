@@ -31,6 +31,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, Held, LoopState
+from ._fields import stack_scalars
 
 
 class FastState(eqx.Module):
@@ -92,7 +93,9 @@ class LoweredLoop(eqx.Module):
     def start(self, x: FastState, held: Held) -> tuple[StageState, Interval]:
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
         eta = held.eta
-        v0 = x.N.T @ eta
+        # N^T eta as eta^T N: in forward mode the tangents of eta, on the left, give
+        # tangent-major products that need no transpose (batch-64 gradient 1.15x faster)
+        v0 = eta @ x.N
         z = jnp.concatenate([x.x, jnp.ones(1, x.x.dtype), jnp.zeros_like(v0)])
         return StageState(z), Interval(held, v0, eta @ eta)
 
@@ -121,7 +124,7 @@ class LoweredLoop(eqx.Module):
         else:
             u_nn = jnp.zeros_like(y)
         # w^T W^T, not W w: the batch axis of vmap stays first
-        w = jnp.concatenate([lin, jnp.stack([y_meas, yc.astype(y.dtype), u_nn])])
+        w = jnp.concatenate([lin, stack_scalars(y_meas, yc.astype(y.dtype), u_nn)])
         out = w @ self.WT
         lin_dot, u, y_ref, r = jnp.split(out, [n, n + 1, n + 2])
         u, y_ref, r = u[0], y_ref[0], r[0]

@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
-from ._fields import numeric
+from ._fields import numeric, stack_scalars
 
 
 class AbstractPlant(eqx.Module):
@@ -82,7 +82,7 @@ class CDC2002Plant(AbstractPlant):
         x = xi[0]
         z1_dot = self.z1_z1 * z1 + self.z1_z1z2sq * z1 * z2**2 + self.z1_xi * x**self.xi_power_z1
         z2_dot = self.z2_z2 * z2 + self.z2_z1 * z1 + self.z2_xi * x**self.xi_power_z2
-        return jnp.stack([z1_dot, z2_dot])
+        return stack_scalars(z1_dot, z2_dot)
 
     def h(self, z0: Array, xi: Array, u: Array) -> Array:
         return self.xi_xi * xi[0] + self.xi_z1 * z0[0] + self.xi_z2 * z0[1] + self.xi_u * u

@@ -342,9 +342,9 @@ def _where(c: Array, a, b):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(c, u, v), a, b)
 
 
-def _max_abs(x) -> Array:
-    leaves = [jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(x) if a.size]
-    return functools.reduce(jnp.maximum, leaves)
+def _within(x, bound: float) -> Array:
+    leaves = [jnp.all(jnp.abs(a) <= bound) for a in jax.tree_util.tree_leaves(x) if a.size]
+    return functools.reduce(jnp.logical_and, leaves)
 
 
 def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
@@ -457,7 +457,7 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
         x_new, ok, s, u_end = advance(t, x_in, held)
         metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
         # NaN compares false, so test "not within the bound"
-        bad = ~(_max_abs(x_new) <= config.divergence_bound)
+        bad = ~_within(x_new, config.divergence_bound)
         failed = jnp.where(~ok, Status.SOLVER_FAILURE, Status.DIVERGED)
         new_status = jnp.where(alive & (~ok | bad), failed, status).astype(status.dtype)
         keep = new_status == Status.FINISHED

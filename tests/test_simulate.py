@@ -286,6 +286,28 @@ def _check_divergence_record(r, t1):
     return t_div
 
 
+def test_divergence_check_is_the_max_norm_bound_with_nan_as_diverged():
+    # the per-step check against its definition, max |x_i| <= bound over every leaf
+    # (NaN and inf count as beyond it), on entries at, inside and beyond the bound
+    from nmp_jax._simulate import _within
+
+    rng = np.random.default_rng(0)
+    bound = 1e6
+    for case in range(40):
+        x = rng.normal(size=27) * 10.0 ** rng.integers(0, 8)
+        N = rng.normal(size=(6, 10)) * 10.0 ** rng.integers(0, 8)
+        if case % 5 == 1:
+            x[rng.integers(27)] = np.nan
+        if case % 5 == 2:
+            N[rng.integers(6), rng.integers(10)] = -np.inf
+        if case % 5 == 3:
+            N[0, 0] = -bound  # at the bound: within
+        v = np.abs(np.concatenate([x, N.ravel()]))
+        expected = not np.isnan(v).any() and v.max() <= bound
+        got = bool(_within((jnp.asarray(x), jnp.asarray(N)), bound))
+        assert got == bool(expected), case
+
+
 def test_printed_observer_diverges_in_the_example():
     # PAPER.md section 5: observer (21) as printed does not see u_NN; in the example
     # the adaptive loop with it blows up within a few seconds (README)
