@@ -329,21 +329,31 @@ class Objective(eqx.Module):
             loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights
         )
 
-    def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
-        if not self.batch:
-            return self.run_loss(apply_theta(self.scenario, self.tunables, theta))
+    def _batch_run(self) -> Callable[[dict[str, jax.Array], jax.Array], jax.Array]:
+        """``one(theta, i)``: the loss of run ``i`` of the robust loss's batch."""
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         key = jax.random.PRNGKey(self.key)
 
-        def one(i, th):
+        def one(th, i):
             sc = apply_theta(self.scenario, self.tunables, th)
             return self.run_loss(perturbed(sc, plan, i, key)[0])
 
+        return one
+
+    def _aggregate(self, losses: jax.Array) -> jax.Array:
+        """The robust loss of the batch's ``losses``: their mean or CVaR."""
+        return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
+
+    def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
+        if not self.batch:
+            return self.run_loss(apply_theta(self.scenario, self.tunables, theta))
         # theta is given a batch axis, so that reverse mode sums its cotangent over the
         # batch once, after the scan, rather than at every step inside it
         b = lambda a: jnp.broadcast_to(a, (self.batch, *jnp.shape(a)))
-        losses = jax.vmap(one)(jnp.arange(self.batch), jax.tree_util.tree_map(b, theta))
-        return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
+        losses = jax.vmap(self._batch_run())(
+            jax.tree_util.tree_map(b, theta), jnp.arange(self.batch)
+        )
+        return self._aggregate(losses)
 
 
 @eqx.filter_jit
@@ -415,14 +425,28 @@ def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str
         return jax.value_and_grad(lambda th: objective(th))(theta)
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
 
-    def f(v):
-        loss = objective(unravel(v))
-        return loss, loss
+    def with_aux(f):
+        # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
+        # separate objective(theta) was not merged by XLA: 5.4x instead of 4.5x forward)
+        def g(v, *args):
+            loss = f(unravel(v), *args)
+            return loss, loss
 
-    # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
-    # separate objective(theta) was not merged by XLA: 5.4x instead of 4.5x forward)
-    jac, loss = jax.jacfwd(f, has_aux=True)(flat)
-    return loss, unravel(jac)
+        return g
+
+    if not objective.batch:
+        jac, loss = jax.jacfwd(with_aux(objective), has_aux=True)(flat)
+        return loss, unravel(jac)
+    # a batch: each run's tangents (its Jacobian), then the chain rule through the
+    # robust aggregate. The tangent axis then sits inside the batch axis, so the
+    # products keep it there without transposes (measured: 1.05-1.07x faster at 64)
+    one = with_aux(objective._batch_run())
+    jacs, losses = jax.vmap(lambda i: jax.jacfwd(one, has_aux=True)(flat, i))(
+        jnp.arange(objective.batch)
+    )
+    loss, pullback = jax.vjp(objective._aggregate, losses)
+    (weights,) = pullback(jnp.ones_like(loss))
+    return loss, unravel(weights @ jacs)
 
 
 _gradient = eqx.filter_jit(_value_and_grad)

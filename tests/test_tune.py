@@ -240,6 +240,12 @@ def test_robust_batch_and_heldout_are_disjoint():
     draws = [nj._sweep.perturbed(sc, plan, i, key) for i in range(4)]
     singles = [float(nj.run(d[0]).metrics.sum_e2) * sc.sample_period for d in draws]
     np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-10)
+    # forward mode through the batch (each run's tangents, then the chain rule through
+    # the CVaR) against finite differences of the robust loss
+    l_fwd, g_fwd = gradient(obj, theta, mode="forward")
+    assert float(l_fwd) == pytest.approx(float(value(obj, theta)), rel=1e-12)
+    fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
+    assert abs(float(g_fwd["network.F"]) - fd) <= 1e-6 * abs(fd), (g_fwd, fd)
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
