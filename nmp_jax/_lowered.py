@@ -68,6 +68,22 @@ class StageSignals(NamedTuple):
     u_nn: Array
 
 
+@jax.custom_jvp
+def _hidden_input(N: Array, eta: Array) -> Array:
+    """``N^T eta``, the hidden layer's input of (16)."""
+    return N.T @ eta
+
+
+@_hidden_input.defjvp
+def _hidden_input_jvp(primals, tangents):
+    # The tangent as eta^T N products, the tangents on the left: under jacfwd they come
+    # out tangent-major, with no transpose (batch-64 forward-mode gradient about 1.15x
+    # faster). The primal stays N^T eta, which XLA fuses into fewer kernels (40
+    # against 43 per step for one run).
+    (N, eta), (dN, deta) = primals, tangents
+    return N.T @ eta, deta @ N + eta @ dN
+
+
 class LoweredLoop(eqx.Module):
     """:class:`ClosedLoop` with its linear parts as one matrix (see the module doc)."""
 
@@ -93,9 +109,7 @@ class LoweredLoop(eqx.Module):
     def start(self, x: FastState, held: Held) -> tuple[StageState, Interval]:
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
         eta = held.eta
-        # N^T eta as eta^T N: in forward mode the tangents of eta, on the left, give
-        # tangent-major products that need no transpose (batch-64 gradient 1.15x faster)
-        v0 = eta @ x.N
+        v0 = _hidden_input(x.N, eta)
         z = jnp.concatenate([x.x, jnp.ones(1, x.x.dtype), jnp.zeros_like(v0)])
         return StageState(z), Interval(held, v0, eta @ eta)
 
