@@ -69,17 +69,18 @@ class StageSignals(NamedTuple):
 
 
 @jax.custom_jvp
-def _hidden_input(N: Array, eta: Array) -> Array:
-    """``N^T eta``, the hidden layer's input of (16)."""
+def _hidden_input_tangent_major(N: Array, eta: Array) -> Array:
+    """``N^T eta``, the hidden layer's input of (16), for forward mode."""
     return N.T @ eta
 
 
-@_hidden_input.defjvp
+@_hidden_input_tangent_major.defjvp
 def _hidden_input_jvp(primals, tangents):
     # The tangent as eta^T N products, the tangents on the left: under jacfwd they come
-    # out tangent-major, with no transpose (batch-64 forward-mode gradient about 1.15x
-    # faster). The primal stays N^T eta, which XLA fuses into fewer kernels (40
-    # against 43 per step for one run).
+    # out tangent-major, with no transpose (batch-64 forward-mode gradient 1.15-1.2x
+    # faster). Reverse mode transposes this form into slower products (1.15-1.2x), so
+    # it keeps JAX's own rule. The primal stays N^T eta, which XLA fuses into fewer
+    # kernels than eta^T N (40 against 43 per step for one run).
     (N, eta), (dN, deta) = primals, tangents
     return N.T @ eta, deta @ N + eta @ dN
 
@@ -90,6 +91,7 @@ class LoweredLoop(eqx.Module):
     loop: ClosedLoop
     WT: Array  # W^T, where [lin'; u; y_ref; r] = W [lin; y_meas; yc; u_nn]
     sizes: tuple[int, ...] = eqx.field(static=True)  # plant, controller .. compensator, M
+    tangent_major: bool = eqx.field(default=False, static=True)  # forward-mode form
 
     @property
     def n_lin(self) -> int:
@@ -109,7 +111,7 @@ class LoweredLoop(eqx.Module):
     def start(self, x: FastState, held: Held) -> tuple[StageState, Interval]:
         """The interval's initial stage state (``alpha = 1``, ``beta = 0``)."""
         eta = held.eta
-        v0 = _hidden_input(x.N, eta)
+        v0 = _hidden_input_tangent_major(x.N, eta) if self.tangent_major else x.N.T @ eta
         z = jnp.concatenate([x.x, jnp.ones(1, x.x.dtype), jnp.zeros_like(v0)])
         return StageState(z), Interval(held, v0, eta @ eta)
 
@@ -155,9 +157,10 @@ class LoweredLoop(eqx.Module):
         return rates, StageSignals(y, y_ref, u, u_nn)
 
 
-def lower(loop: ClosedLoop) -> LoweredLoop:
+def lower(loop: ClosedLoop, *, tangent_major: bool = False) -> LoweredLoop:
     """``W``: the Jacobian of the (linear) :meth:`ClosedLoop.linear_part`, with the row
-    ``(P bbar)^T`` of ``r`` in (22)."""
+    ``(P bbar)^T`` of ``r`` in (22); ``tangent_major``: the form of ``N^T eta`` whose
+    derivative runs faster in forward mode."""
     x = loop.initial_state()
     lin_sizes = tuple(a.shape[0] for a in (x.controller, x.reference, x.E_hat, x.compensator))
     n = sum(lin_sizes)
@@ -170,4 +173,5 @@ def lower(loop: ClosedLoop) -> LoweredLoop:
         return jnp.concatenate([*rates, jnp.stack([lp.u, lp.y_ref, e_hat @ Pb])])
 
     W = jax.jacfwd(f)(jnp.zeros(n + 3, x.plant.dtype))
-    return LoweredLoop(loop, W.T, (x.plant.shape[0], *lin_sizes, x.M.shape[0]))
+    sizes = (x.plant.shape[0], *lin_sizes, x.M.shape[0])
+    return LoweredLoop(loop, W.T, sizes, tangent_major)

@@ -99,6 +99,13 @@ class SimulationConfig(eqx.Module):
         checkpoints). ``"treeverse"``: online treeverse checkpointing, memory of
         exactly ``checkpoints`` carries whatever the horizon, at the price of more
         recomputation and bookkeeping; not forward-mode differentiable.
+    differentiation
+        The mode of automatic differentiation the program is written for:
+        ``"reverse"`` (default) or ``"forward"``. The numbers are the same, derivatives
+        included; only the form of the derivative of ``N^T eta`` (16) differs, the one
+        XLA runs faster in that mode (batch 64, measured: either mode 1.15-1.2x slower
+        in the other's form). :func:`nmp_jax.gradient` and :func:`nmp_jax.tune` set it
+        for the mode they use.
     """
 
     t1: float = eqx.field(default=90.0, static=True)
@@ -113,8 +120,13 @@ class SimulationConfig(eqx.Module):
     stepper: str = eqx.field(default="unrolled", static=True)
     checkpoints: int | None = eqx.field(default=None, static=True)
     checkpointing: str = eqx.field(default="blocks", static=True)
+    differentiation: str = eqx.field(default="reverse", static=True)
 
     def __check_init__(self):
+        if self.differentiation not in ("reverse", "forward"):
+            raise ValueError(
+                f"`differentiation` must be 'reverse' or 'forward', got {self.differentiation!r}."
+            )
         if self.checkpointing not in CHECKPOINTING:
             raise ValueError(
                 f"`checkpointing` must be one of {CHECKPOINTING}, got {self.checkpointing!r}."
@@ -375,7 +387,7 @@ def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
 def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
     """Fixed-step explicit Runge-Kutta on the lowered loop (:mod:`._lowered`); the same
     contract as :func:`_flat_path`."""
-    low = lower(loop)
+    low = lower(loop, tangent_major=config.differentiation == "forward")
     Ts = loop.sample_period
     dt = Ts / config.substeps
 

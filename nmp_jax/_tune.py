@@ -409,7 +409,8 @@ def resolve_mode(
 
 def _for_mode(objective: Objective, mode: str) -> Objective:
     """``objective`` as ``mode`` (resolved) differentiates it: forward mode stores
-    nothing, so it drops the checkpoints."""
+    nothing, so it drops the checkpoints, and its simulation takes the forward-mode
+    form (``SimulationConfig.differentiation``)."""
     if mode == "reverse":
         return objective
     if _treeverse(objective):
@@ -417,7 +418,11 @@ def _for_mode(objective: Objective, mode: str) -> Objective:
             "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
             "Objective (treeverse has no forward-mode rule)"
         )
-    return dataclasses.replace(objective, checkpoints=None)
+    sc = objective.scenario
+    sim = dataclasses.replace(sc.simulation, differentiation="forward")
+    return dataclasses.replace(
+        objective, checkpoints=None, scenario=dataclasses.replace(sc, simulation=sim)
+    )
 
 
 def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str):

@@ -308,6 +308,28 @@ def test_divergence_check_is_the_max_norm_bound_with_nan_as_diverged():
         assert got == bool(expected), case
 
 
+def test_forward_mode_form_gives_the_same_tangents():
+    # SimulationConfig.differentiation changes only the form of N^T eta's derivative:
+    # the tangents of a run (network gains F, G, k) agree, values bit for bit
+    loop = build_jit(adaptive_scenario())
+    cfg = nj.SimulationConfig(t1=0.5, save_every=50)
+
+    def f(gains, c):
+        net = eqx.tree_at(lambda n: (n.F, n.G, n.k), loop.network, gains)
+        return nj.simulate(eqx.tree_at(lambda lp: lp.network, loop, net), c).metrics.sum_e2
+
+    gains = (loop.network.F, loop.network.G, loop.network.k)
+    ones = tuple(jnp.ones_like(g) for g in gains)
+    fwd = dataclasses.replace(cfg, differentiation="forward")
+    v_r, t_r = jax.jvp(lambda g: f(g, cfg), (gains,), (ones,))
+    v_f, t_f = jax.jvp(lambda g: f(g, fwd), (gains,), (ones,))
+    assert float(v_r) == float(v_f)
+    np.testing.assert_allclose(float(t_f), float(t_r), rtol=1e-12)
+    assert abs(float(t_r)) > 0
+    with pytest.raises(ValueError, match="`differentiation`"):
+        nj.SimulationConfig(differentiation="sideways")
+
+
 def test_printed_observer_diverges_in_the_example():
     # PAPER.md section 5: observer (21) as printed does not see u_NN; in the example
     # the adaptive loop with it blows up within a few seconds (README)
