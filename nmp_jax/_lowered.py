@@ -77,8 +77,8 @@ def _hidden_input_tangent_major(N: Array, eta: Array) -> Array:
 @_hidden_input_tangent_major.defjvp
 def _hidden_input_jvp(primals, tangents):
     # The tangent as eta^T N products, the tangents on the left: under jacfwd they come
-    # out tangent-major, with no transpose (batch-64 forward-mode gradient 1.15-1.2x
-    # faster). Reverse mode transposes this form into slower products (1.15-1.2x), so
+    # out tangent-major, with no transpose (batch-64 forward-mode gradient 1.1-1.2x
+    # faster). Reverse mode transposes this form into slower products (1.2-1.25x), so
     # it keeps JAX's own rule. The primal stays N^T eta, which XLA fuses into fewer
     # kernels than eta^T N (40 against 43 per step for one run).
     (N, eta), (dN, deta) = primals, tangents

@@ -103,7 +103,7 @@ class SimulationConfig(eqx.Module):
         The mode of automatic differentiation the program is written for:
         ``"reverse"`` (default) or ``"forward"``. The numbers are the same, derivatives
         included; only the form of the derivative of ``N^T eta`` (16) differs, the one
-        XLA runs faster in that mode (batch 64, measured: either mode 1.15-1.2x slower
+        XLA runs faster in that mode (batch 64, measured: either mode 1.1-1.25x slower
         in the other's form). :func:`nmp_jax.gradient` and :func:`nmp_jax.tune` set it
         for the mode they use.
     """

@@ -365,8 +365,8 @@ def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
 #: how :func:`gradient` and :func:`tune` differentiate
 MODES = ("reverse", "forward", "auto")
 #: ``mode="auto"`` differentiates in forward mode up to this many tuned scalars. Measured
-#: (F, G, k, 90 s, batch 64, one pool thread): forward 4.5x the forward pass, reverse
-#: 6.6x (``auto`` blocks); each more tangent costs about 1.2 forward passes
+#: (F, G, k, batch 64, one pool thread): forward mode 4.5-4.6x the forward pass, reverse
+#: 7.2x (``auto`` blocks, 20 s); each more tangent costs about 1.2 forward passes
 FORWARD_MAX_SCALARS = 4
 
 
