@@ -102,10 +102,11 @@ class SimulationConfig(eqx.Module):
     differentiation
         The mode of automatic differentiation the program is written for:
         ``"reverse"`` (default) or ``"forward"``. The numbers are the same, derivatives
-        included; only the form of the derivative of ``N^T eta`` (16) differs, the one
-        XLA runs faster in that mode (batch 64, measured: either mode 1.1-1.25x slower
-        in the other's form). :func:`nmp_jax.gradient` and :func:`nmp_jax.tune` set it
-        for the mode they use.
+        included; only the form of the derivative of ``N^T eta`` (16) on the default
+        fixed-step (``"unrolled"``) path differs, the one XLA runs faster in that mode
+        (batch 64, measured: either mode 1.1-1.25x slower in the other's form). The
+        ``"diffrax"`` stepper and adaptive steps ignore it. :func:`nmp_jax.gradient` and
+        :func:`nmp_jax.tune` set it for the mode they use.
     """
 
     t1: float = eqx.field(default=90.0, static=True)
@@ -355,6 +356,7 @@ def _where(c: Array, a, b):
 
 
 def _within(x, bound: float) -> Array:
+    """Every entry of every leaf of ``x`` within ``[-bound, bound]`` (NaN is not)."""
     leaves = [jnp.all(jnp.abs(a) <= bound) for a in jax.tree_util.tree_leaves(x) if a.size]
     return functools.reduce(jnp.logical_and, leaves)
 
