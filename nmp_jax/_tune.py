@@ -11,6 +11,7 @@ the carry (``SimulationConfig.checkpoints``, ``checkpointing``): by default abou
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import time
@@ -159,6 +160,23 @@ def _default_matrix(scenario: Scenario, path: str) -> jax.Array:
     return jnp.eye(loop.reference.Abar.shape[0])
 
 
+def _inactive(scenario: Scenario, path: str) -> str | None:
+    """Why the numeric setting ``path`` has an exactly zero gradient, or ``None``."""
+    if not bool(jnp.all(jnp.isfinite(jnp.asarray(_get(scenario, path))))):
+        return "it is not finite (inf switches the setting off)"
+    if path.startswith("fault.") and scenario.fault.coefficient is None:
+        return "the scenario has no fault (fault.coefficient is unset)"
+    if path == "disturbance.input_step" and not bool(
+        jnp.isfinite(scenario.disturbance.input_step_time)
+    ):
+        return "disturbance.input_step_time is inf, so the step never comes"
+    if path == "command.period" and scenario.command.kind == "step":
+        return "a step command has no period"
+    if path == "command.period" and scenario.command.kind == "square":
+        return "a square wave is piecewise constant in its period (zero gradient almost everywhere)"
+    return None
+
+
 def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario, list[Tunable]]:
     """Check the named parameters and pick their transforms.
 
@@ -216,6 +234,9 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
             raise ScenarioError(name, f"{path} is not a numeric setting of this scenario")
         if not jnp.issubdtype(jnp.result_type(value), jnp.floating):
             raise ScenarioError(name, f"{path} is not a real number; it has no gradient")
+        inactive = _inactive(scenario, path)
+        if inactive:
+            raise ScenarioError(name, f"{path} has no effect: {inactive}")
         if path in POSITIVE:
             if not bool(jnp.all(jnp.asarray(value) > 0)):
                 raise ScenarioError(
@@ -272,11 +293,14 @@ class Objective(eqx.Module):
     weights
         Loss weights.
     perturbations
-        For a robust loss: the draws of the batch (as in :func:`nmp_jax.sweep`).
+        For a robust loss: the draws of the batch (as in :func:`nmp_jax.sweep`), random
+        ones only (no grids or structural variants). A tuned setting may be drawn only
+        around its value (``relative``, or ``normal`` without ``mean``): an absolute
+        draw would replace it in every run and zero its gradient (an error naming it).
     batch
         Batch size of the robust loss (``0``: the scenario alone).
     robust
-        ``"mean"`` or ``"cvar"`` over the batch.
+        ``"mean"`` or ``"cvar"`` over the batch (``"cvar"`` needs ``batch >= 1``).
     alpha
         The CVaR fraction.
     key
@@ -304,16 +328,49 @@ class Objective(eqx.Module):
 
     def __check_init__(self):
         require_int("batch", self.batch, 0)
+        require_int("key", self.key, 0)
+        if self.key >= 2**63:
+            raise ScenarioError("key", f"must be < 2**63, got {self.key!r}")
+        if not isinstance(self.weights, LossWeights):
+            raise ScenarioError(
+                "weights", f"must be a LossWeights, got {type(self.weights).__name__}"
+            )
         if self.robust not in ("mean", "cvar"):
             raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
-        if not 0 < self.alpha <= 1:
-            raise ScenarioError("alpha", f"must lie in (0, 1], got {self.alpha!r}")
+        if self.robust == "cvar" and not self.batch:
+            raise ScenarioError("robust", "'cvar' is a loss over a batch: set batch >= 1")
+        if not (isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1):
+            raise ScenarioError("alpha", f"must be a number in (0, 1], got {self.alpha!r}")
+        if self.batch:
+            self._check_draws()
         if self.checkpoints != "auto":
             require_int("checkpoints", self.checkpoints, 1, optional=True)
         if self.checkpointing not in CHECKPOINTING:
             raise ScenarioError(
                 "checkpointing", f"must be one of {CHECKPOINTING}, got {self.checkpointing!r}"
             )
+
+    def _check_draws(self):
+        # a tuned setting that every run draws afresh has a zero gradient; grids and
+        # structural variants would not spread over the batch's indices as in `sweep`
+        for p in self.perturbations:
+            if p.kind in ("grid", "structural"):
+                raise ScenarioError(
+                    f"perturbation {p.path!r}",
+                    f"a tuning batch takes random draws (uniform, normal), not {p.kind}; "
+                    "use nmp-jax sweep for grids and structural variants",
+                )
+        plan = make_plan(self.scenario, self.perturbations, self.batch)
+        tuned = {t.path for t in self.tunables}
+        for path, p in plan.draws:
+            absolute = (p.kind == "uniform" and p.relative is None) or p.mean is not None
+            if path in tuned and absolute:
+                raise ScenarioError(
+                    path,
+                    f"is tuned, but the perturbation {p.path!r} draws it afresh in every "
+                    "run, so its gradient would be zero; drop that perturbation or make it "
+                    "relative",
+                )
 
     def _config(self):
         sim = self.scenario.simulation
@@ -483,8 +540,44 @@ def gradient(
     -------
     The loss (a scalar) and its gradient, a dict shaped like ``theta``.
     """
+    _check_theta(objective, theta)
     mode = resolve_mode(objective, mode)
     return _gradient(_for_mode(objective, mode), theta, mode)
+
+
+def _finite_or_none(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite_or_none(v) for v in x]
+    return x
+
+
+def _check_theta(objective: Objective, theta: Any) -> None:
+    expected = sorted(t.path for t in objective.tunables)
+    if not isinstance(theta, dict) or sorted(theta) != expected:
+        got = sorted(theta) if isinstance(theta, dict) else type(theta).__name__
+        raise ValueError(f"`theta` must be a dict with the keys {expected}, got {got}")
+
+
+def _fingerprint(objective: Objective) -> dict[str, str]:
+    """What fixes the loss of ``objective`` (not how it is differentiated), as strings:
+    a resumed run must minimise the same loss."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(objective.scenario):
+        digest.update(np.asarray(leaf).tobytes())
+    out = {
+        "scenario": digest.hexdigest(),
+        "simulation": repr(objective.scenario.simulation),
+        "weights": repr(objective.weights),
+        "batch": repr(objective.batch),
+    }
+    if objective.batch:  # without a batch, the draws do not enter the loss
+        for name in ("perturbations", "robust", "alpha", "key"):
+            out[name] = repr(getattr(objective, name))
+    return out
 
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
@@ -577,6 +670,12 @@ def tune(
         raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
     requested, mode = mode, resolve_mode(objective, mode)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError(
+            f"`optimizer` must be an optax GradientTransformation (e.g. optax.adam(0.05)), "
+            f"got {type(optimizer).__name__}"
+        )
+    fingerprint = _fingerprint(objective)
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
     history: dict[str, list] = {"loss": [], "params": [], "grad_norm": [], "wall_s": []}
@@ -608,6 +707,15 @@ def tune(
                         f"with mode {saved_mode!r} (or 'auto'), or start afresh",
                     )
                 mode = saved_mode
+                # files from before the objective was saved are not checked
+                saved_obj = json.loads(str(f["objective"])) if "objective" in f.files else {}
+                for name, v in saved_obj.items():
+                    if fingerprint.get(name) != v:
+                        raise ScenarioError(
+                            name,
+                            f"{state_file} was tuned with another {name} of the objective; "
+                            "resume with the same scenario and objective, or start afresh",
+                        )
                 flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
                 start = int(f["step"])
                 # the history travels in the same atomic file as theta, so a kill between
@@ -660,10 +768,12 @@ def tune(
                 history=np.asarray(json.dumps(history)),
                 params=np.asarray(json.dumps(paths)),
                 mode=np.asarray(mode),
+                objective=np.asarray(json.dumps(fingerprint)),
                 **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
             )
             (out / "state.tmp.npz").replace(out / "state.npz")
-            (out / "history.json").write_text(json.dumps(history, indent=1))
+            # JSON has no inf or NaN: a non-finite number (a step that overflowed) is null
+            (out / "history.json").write_text(json.dumps(_finite_or_none(history), indent=1))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.5g}")

@@ -278,6 +278,7 @@ def cmd_tune(args) -> int:
 
     import nmp_jax as nj
     from nmp_jax import plots
+    from nmp_jax._scenario import require_int
     from nmp_jax._sweep import default_perturbations, load_sweep_file
     from nmp_jax._tune import (
         ALIASES,
@@ -295,12 +296,30 @@ def cmd_tune(args) -> int:
         raise nj.ScenarioError("lr", f"must be a finite number > 0, got {args.lr}")
     if args.heldout < 0:
         raise nj.ScenarioError("heldout", f"must be >= 0, got {args.heldout}")
+    # checked before any work, so that a bad value costs nothing and writes nothing
+    require_int("steps", args.steps, 1)
+    require_int("patience", args.patience, 1, optional=True)
+    if not 0 <= args.seed < 2**63:
+        raise nj.ScenarioError("seed", f"must be an integer in [0, 2**63), got {args.seed}")
+    if args.sweep and not args.batch:
+        raise nj.ScenarioError("sweep", "gives the draws of a batch: set --batch >= 1")
+    if args.robust == "cvar" and not args.batch:
+        raise nj.ScenarioError("robust", "'cvar' is a loss over a batch: set --batch >= 1")
     scenario = _load(args.config)
     names = [p.strip() for p in args.params.split(",") if p.strip()]
     tuned_in, tunables = resolve_tunables(scenario, names)
-    perturbations = (
-        load_sweep_file(args.sweep)[0] if args.sweep else default_perturbations(scenario)
-    )
+    perturbations = default_perturbations(scenario)
+    if args.sweep:
+        perturbations, settings = load_sweep_file(args.sweep)
+        # the batch and its seed come from the command line; a sweep file that says
+        # otherwise would be silently overruled
+        for key, given in (("n", args.batch), ("seed", args.seed)):
+            if key in settings and settings[key] != given:
+                raise nj.ScenarioError(
+                    f"sweep.{key}",
+                    f"is {settings[key]} in {args.sweep}, but tuning takes it from "
+                    f"--{'batch' if key == 'n' else 'seed'} ({given}); make them agree",
+                )
     weights = LossWeights(
         ise=args.w_ise, itae=args.w_itae, effort=args.w_effort, weight_norm=args.w_weights
     )
@@ -450,7 +469,7 @@ def make_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--params",
         required=True,
-        help="comma-separated: F,G,k,Q,speed,lqr_R,ltr_q,lqr_Q,slope,bias,init_scale or dotted paths",
+        help="comma-separated: F,G,k,Q,speed,lqr_R,ltr_q,lqr_Q,slope,bias,init_scale,amplitude or dotted paths",
     )
     t.add_argument(
         "--batch",

@@ -111,7 +111,13 @@ CLI_BAD_ARGS = [
     ("tune-steps-zero", ["tune", "--config", "{cfg}", "--params", "F", "--steps", "0", "--out", "{tmp}/t"], "steps"),
     ("tune-lr-negative", ["tune", "--config", "{cfg}", "--params", "F", "--lr", "-0.1", "--out", "{tmp}/t"], "lr:"),
     ("tune-batch-negative", ["tune", "--config", "{cfg}", "--params", "F", "--batch", "-2", "--out", "{tmp}/t"], "batch:"),
-    ("tune-alpha-zero", ["tune", "--config", "{cfg}", "--params", "F", "--robust", "cvar", "--alpha", "0", "--out", "{tmp}/t"], "alpha:"),
+    ("tune-alpha-zero", ["tune", "--config", "{cfg}", "--params", "F", "--batch", "2", "--robust", "cvar", "--alpha", "0", "--out", "{tmp}/t"], "alpha:"),
+    ("tune-cvar-no-batch", ["tune", "--config", "{cfg}", "--params", "F", "--robust", "cvar", "--out", "{tmp}/t"], "robust:"),
+    ("tune-sweep-no-batch", ["tune", "--config", "{cfg}", "--params", "F", "--sweep", "{grid}", "--out", "{tmp}/t"], "sweep:"),
+    ("tune-sweep-grid", ["tune", "--config", "{cfg}", "--params", "F", "--sweep", "{grid}", "--batch", "2", "--out", "{tmp}/t"], "not grid"),
+    ("tune-sweep-n-differs", ["tune", "--config", "{cfg}", "--params", "F", "--sweep", "{seed7}", "--batch", "2", "--out", "{tmp}/t"], "sweep.n"),
+    ("tune-seed-huge", ["tune", "--config", "{cfg}", "--params", "F", "--seed", "99999999999999999999", "--out", "{tmp}/t"], "seed:"),
+    ("tune-amplitude-redrawn", ["tune", "--config", "{cfg}", "--params", "amplitude", "--batch", "2", "--out", "{tmp}/t"], "command.amplitude"),
     ("tune-patience-zero", ["tune", "--config", "{cfg}", "--params", "F", "--patience", "0", "--out", "{tmp}/t"], "patience:"),
     ("tune-checkpoints-zero", ["tune", "--config", "{cfg}", "--params", "F", "--checkpoints", "0", "--out", "{tmp}/t"], "checkpoints"),
     ("tune-mode-unknown", ["tune", "--config", "{cfg}", "--params", "F", "--mode", "sideways", "--out", "{tmp}/t"], "--mode"),
@@ -132,11 +138,18 @@ def test_cli_rejects_bad_arguments_in_one_line(name, argv, names, tmp_path, caps
     bad_sweep.write_text("[[perturbation]]\npath = 'network.F'\nlow = 1\nhigh = 2\nbogus = 3\n")
     bad_seed = tmp_path / "seed.toml"
     bad_seed.write_text("[sweep]\nseed = 'a'\n")
-    argv = [a.format(tmp=tmp_path, cfg=cfg, sweep=bad_sweep, seed=bad_seed) for a in argv]
+    grid = tmp_path / "grid.toml"
+    grid.write_text("[[perturbation]]\npath = 'network.F'\nkind = 'grid'\nvalues = [1, 2]\n")
+    seed7 = tmp_path / "seed7.toml"
+    seed7.write_text("[sweep]\nn = 7\n[[perturbation]]\npath = 'plant.*'\nrelative = 0.1\n")
+    fmt = dict(tmp=tmp_path, cfg=cfg, sweep=bad_sweep, seed=bad_seed, grid=grid, seed7=seed7)
+    argv = [a.format(**fmt) for a in argv]
     rc, err = _cli(argv, capsys)
     assert rc == 2
     line = _one_clean_line(err)
     assert line.startswith("nmp-jax") and "error: " in line and names in line, line
+    # rejected before any work: nothing written
+    assert not (tmp_path / "t").exists() or not any((tmp_path / "t").iterdir())
 
 
 def test_cli_unexpected_error_is_one_line_unless_asked(monkeypatch, tmp_path, capsys):

@@ -2,6 +2,7 @@
 divergence, a short tuning run, held-out evaluation and resume."""
 
 import dataclasses
+import json
 
 import equinox as eqx
 import jax
@@ -271,10 +272,17 @@ def test_cvar_closed_form():
         ({"observer_K": True}, "speed", "explicit observer.K"),
         ({"compensator_off": True}, "lqr_R", "compensator is off"),
         ({}, "command.kind", "no such parameter|not a numeric"),
+        # settings that are off: their gradient is exactly zero
+        ({}, "disturbance.saturation", "not finite"),
+        ({}, "disturbance.input_step", "never comes"),
+        ({}, "fault.value", "no fault"),
+        ({"square": True}, "command.period", "piecewise constant"),
     ],
 )
 def test_untunable_parameters_are_named(overrides, name, match):
     sc = scenario(2.0)
+    if overrides.get("square"):
+        sc = dataclasses.replace(sc, command=dataclasses.replace(sc.command, kind="square"))
     if overrides.get("observer_K"):
         loop = nj.build(sc)
         sc = dataclasses.replace(
@@ -293,3 +301,75 @@ def test_tune_keeps_the_best_iterate(tmp_path, all_params):
     losses = res.history["loss"]
     assert res.best_step == int(np.argmin(losses))
     np.testing.assert_allclose(float(value(obj, res.best_theta)), min(losses), rtol=1e-12)
+
+
+def test_batch_draws_that_would_zero_a_gradient_are_named():
+    sc, tun = resolve_tunables(scenario(2.0), ["F", "amplitude"])
+    absolute = Perturbation("command.amplitude", "uniform", low=0.5, high=2.0)
+    with pytest.raises(nj.ScenarioError, match="draws it afresh") as e:
+        Objective(sc, tuple(tun), perturbations=(absolute,), batch=2)
+    assert e.value.key == "command.amplitude"
+    fixed_mean = Perturbation("network.F", "normal", mean=10.0, std=1.0)
+    with pytest.raises(nj.ScenarioError, match="draws it afresh"):
+        Objective(sc, tuple(tun), perturbations=(fixed_mean,), batch=2)
+    # a relative draw keeps the dependence on the tuned value: the gradient is that of
+    # central differences, and not zero
+    relative = Perturbation("command.amplitude", "uniform", relative=0.2)
+    sc1, tun1 = resolve_tunables(scenario(0.5), ["amplitude"])
+    obj = Objective(sc1, tuple(tun1), perturbations=(relative,), batch=2, checkpoints=None)
+    theta = initial_theta(sc1, tun1)
+    g = float(gradient(obj, theta)[1]["command.amplitude"])
+    h = 1e-4
+    at = lambda d: float(value(obj, {"command.amplitude": theta["command.amplitude"] + d}))
+    fd = (at(h) - at(-h)) / (2 * h)
+    assert abs(g) > 1e-12
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
+    # grids and structural variants do not spread over a tuning batch as in `sweep`
+    grid = Perturbation("plant.z1_z1", "grid", values=(1.0, 2.0))
+    variants = Perturbation("observer.variant", "structural", values=("printed", "known_input"))
+    for p in (grid, variants):
+        with pytest.raises(nj.ScenarioError, match="random draws") as e:
+            Objective(sc, tuple(tun), perturbations=(p,), batch=2)
+        assert p.path in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "kwargs,key",
+    [
+        (dict(robust="cvar"), "robust"),
+        (dict(key=-1), "key"),
+        (dict(key=1.5), "key"),
+        (dict(weights={"ise": 1.0}), "weights"),
+        (dict(alpha="0.5", batch=2), "alpha"),
+    ],
+)
+def test_bad_objective_arguments_are_named(kwargs, key):
+    sc, tun = resolve_tunables(scenario(2.0), ["F"])
+    with pytest.raises(nj.ScenarioError) as e:
+        Objective(sc, tuple(tun), **kwargs)
+    assert e.value.key == key
+
+
+def test_bad_theta_and_optimizer_are_named(all_params):
+    obj, theta, _, _ = all_params
+    with pytest.raises(ValueError, match="`theta`"):
+        gradient(obj, {})
+    with pytest.raises(ValueError, match="`optimizer`"):
+        tune(obj, steps=1, optimizer="adam", progress=False)
+
+
+def test_resuming_another_objective_names_what_differs(tmp_path, all_params):
+    obj, _, _, _ = all_params
+    tune(obj, steps=1, optimizer=OPT, patience=None, out=tmp_path, progress=False)
+    other = dataclasses.replace(obj, weights=LossWeights(ise=2.0))
+    with pytest.raises(nj.ScenarioError) as e:
+        tune(other, steps=2, optimizer=OPT, patience=None, out=tmp_path, progress=False)
+    assert e.value.key == "weights" and "state.npz" in str(e.value)
+
+
+def test_history_json_writes_non_finite_numbers_as_null():
+    from nmp_jax._tune import _finite_or_none
+
+    h = {"loss": [0.5, float("inf")], "params": [{"F": float("nan"), "Q": [[1.0, -float("inf")]]}]}
+    text = json.dumps(_finite_or_none(h), allow_nan=False)  # strict JSON, or this raises
+    assert json.loads(text) == {"loss": [0.5, None], "params": [{"F": None, "Q": [[1.0, None]]}]}
