@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -339,7 +340,7 @@ class Objective(eqx.Module):
             raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
         if self.robust == "cvar" and not self.batch:
             raise ScenarioError("robust", "'cvar' is a loss over a batch: set batch >= 1")
-        if not (isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1):
+        if not (isinstance(self.alpha, numbers.Real) and 0 < self.alpha <= 1):
             raise ScenarioError("alpha", f"must be a number in (0, 1], got {self.alpha!r}")
         if self.batch:
             self._check_draws()
