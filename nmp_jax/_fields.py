@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 
@@ -29,3 +33,17 @@ def stack_scalars(*xs: Array) -> Array:
     with the stage vector ``w`` of the lowered loop built this way, the batch-64 forward
     pass 15-20 % faster)."""
     return jnp.concatenate([jnp.reshape(x, (1,)) for x in xs])
+
+
+def finite_or_none(x: Any) -> Any:
+    """``x`` for JSON, which has no inf or NaN: a non-finite number becomes ``None``,
+    through dicts and lists; numbers (arrays of size 1 too) become floats, ints and
+    strings stay as they are."""
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    if x is None or isinstance(x, (str, bool, int)):
+        return x
+    v = float(np.asarray(x))
+    return v if math.isfinite(v) else None

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._fields import finite_or_none
 from ._metrics import run_metrics
 from ._scenario import Scenario, ScenarioError, build, require_int, scenario_to_toml
 from ._simulate import SimulationConfig, Status, simulate
@@ -516,11 +517,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return (max(0.0, c - h), min(1.0, c + h))
 
 
-def _finite_or_none(x) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
 def _quantiles(x: np.ndarray) -> dict[str, float | None]:
     x = x[np.isfinite(x)]
     qs = (5, 25, 50, 75, 95)
@@ -588,7 +584,7 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
         dead = np.flatnonzero(runs[f"{loop}_status"] != Status.FINISHED)
         out[f"{loop}_diverged_runs"] = [
             {"run": int(i), "status": Status(int(runs[f"{loop}_status"][i])).label,
-             "t_diverged": _finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
+             "t_diverged": finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
             for i in dead[:20]
         ]  # fmt: skip
     return out

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._fields import finite_or_none
 from ._scenario import Scenario, ScenarioError, build, require_int
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, make_plan, perturbed
@@ -546,16 +547,6 @@ def gradient(
     return _gradient(_for_mode(objective, mode), theta, mode)
 
 
-def _finite_or_none(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite_or_none(v) for v in x]
-    return x
-
-
 def _check_theta(objective: Objective, theta: Any) -> None:
     expected = sorted(t.path for t in objective.tunables)
     if not isinstance(theta, dict) or sorted(theta) != expected:
@@ -774,7 +765,7 @@ def tune(
             )
             (out / "state.tmp.npz").replace(out / "state.npz")
             # JSON has no inf or NaN: a non-finite number (a step that overflowed) is null
-            (out / "history.json").write_text(json.dumps(_finite_or_none(history), indent=1))
+            (out / "history.json").write_text(json.dumps(finite_or_none(history), indent=1))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.5g}")

@@ -99,11 +99,6 @@ def _load(config: str | None):
     return cdc2002.scenario() if config is None else nj.load_scenario(config)
 
 
-def _json_number(x) -> float | None:
-    x = float(np.asarray(x))
-    return x if math.isfinite(x) else None
-
-
 def _describe(label: str, result) -> str:
     from nmp_jax._metrics import tracking_rms
 
@@ -159,6 +154,7 @@ def reproduction_runs(scenario) -> dict[str, object]:
 def cmd_reproduce(args) -> int:
     import nmp_jax as nj
     from nmp_jax import plots
+    from nmp_jax._fields import finite_or_none
     from nmp_jax._metrics import run_metrics
 
     t0 = time.perf_counter()
@@ -185,8 +181,8 @@ def cmd_reproduce(args) -> int:
         m = run_metrics(r)
         metrics[name] = {
             "status": r.status_name,
-            "t_diverged": _json_number(r.t_diverged),
-            **{k: _json_number(v) for k, v in m.items() if k not in ("status", "t_diverged")},
+            "t_diverged": finite_or_none(r.t_diverged),
+            **{k: finite_or_none(v) for k, v in m.items() if k not in ("status", "t_diverged")},
         }
     # Why an observer variant holds or fails: min Re W(j omega) (nmp_jax._analysis)
     omega = np.logspace(-3, 3, 2000)
@@ -303,8 +299,6 @@ def cmd_tune(args) -> int:
         raise nj.ScenarioError("seed", f"must be an integer in [0, 2**63), got {args.seed}")
     if args.sweep and not args.batch:
         raise nj.ScenarioError("sweep", "gives the draws of a batch: set --batch >= 1")
-    if args.robust == "cvar" and not args.batch:
-        raise nj.ScenarioError("robust", "'cvar' is a loss over a batch: set --batch >= 1")
     scenario = _load(args.config)
     names = [p.strip() for p in args.params.split(",") if p.strip()]
     tuned_in, tunables = resolve_tunables(scenario, names)

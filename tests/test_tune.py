@@ -368,8 +368,13 @@ def test_resuming_another_objective_names_what_differs(tmp_path, all_params):
 
 
 def test_history_json_writes_non_finite_numbers_as_null():
-    from nmp_jax._tune import _finite_or_none
+    from nmp_jax._fields import finite_or_none
 
     h = {"loss": [0.5, float("inf")], "params": [{"F": float("nan"), "Q": [[1.0, -float("inf")]]}]}
-    text = json.dumps(_finite_or_none(h), allow_nan=False)  # strict JSON, or this raises
-    assert json.loads(text) == {"loss": [0.5, None], "params": [{"F": None, "Q": [[1.0, None]]}]}
+    h["step"], h["mode"], h["g"] = 3, "forward", np.float64(2.5)
+    text = json.dumps(finite_or_none(h), allow_nan=False)  # strict JSON, or this raises
+    assert json.loads(text) == {
+        "loss": [0.5, None],
+        "params": [{"F": None, "Q": [[1.0, None]]}],
+        **{"step": 3, "mode": "forward", "g": 2.5},
+    }
