@@ -363,6 +363,15 @@ class Objective(eqx.Module):
                     "use nmp-jax sweep for grids and structural variants",
                 )
         plan = make_plan(self.scenario, self.perturbations, self.batch)
+        std = self.scenario.disturbance.noise_std
+        no_noise = std is None or (not isinstance(std, jax.core.Tracer) and float(std) == 0)
+        if self.batch > 1 and not plan.draws and no_noise:
+            raise ScenarioError(
+                "batch",
+                f"is {self.batch}, but no perturbation draws anything and the scenario "
+                "has no measurement noise, so every run would be the same; give "
+                "perturbations (or noise), or set batch to 0",
+            )
         tuned = {t.path for t in self.tunables}
         for path, p in plan.draws:
             absolute = (p.kind == "uniform" and p.relative is None) or p.mean is not None
@@ -765,7 +774,9 @@ def tune(
             )
             (out / "state.tmp.npz").replace(out / "state.npz")
             # JSON has no inf or NaN: a non-finite number (a step that overflowed) is null
-            (out / "history.json").write_text(json.dumps(finite_or_none(history), indent=1))
+            (out / "history.json").write_text(
+                json.dumps(finite_or_none(history), indent=1, allow_nan=False)
+            )
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.5g}")

@@ -274,6 +274,7 @@ def cmd_tune(args) -> int:
 
     import nmp_jax as nj
     from nmp_jax import plots
+    from nmp_jax._fields import finite_or_none
     from nmp_jax._scenario import require_int
     from nmp_jax._sweep import default_perturbations, load_sweep_file
     from nmp_jax._tune import (
@@ -366,10 +367,12 @@ def cmd_tune(args) -> int:
         "steps": len(result.history["loss"]),
         "initial_params": result.history["params"][0],
         "tuned_params": nj._tune.parameter_values(result.tunables, chosen_theta),
+        # the RMS is over the samples before a divergence, so the status goes with it
         "nominal_scenario_rms": {
             "default": float(nj.tracking_rms(before)),
             "tuned": float(nj.tracking_rms(after)),
         },
+        "nominal_scenario_status": {"default": before.status_name, "tuned": after.status_name},
     }
     if args.heldout:
         train = range(args.batch) if args.batch else ()
@@ -377,11 +380,17 @@ def cmd_tune(args) -> int:
             tuned_in, tuned, perturbations, args.heldout, key=args.seed,
             first_index=max(args.batch, 1) + 10_000, training_indices=train,
         )  # fmt: skip
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.json").write_text(json.dumps(finite_or_none(report), indent=2, allow_nan=False))
     print(
         f"loss {report['initial_loss']:.5g} -> {report['final_loss']:.5g} in {report['steps']} steps"
     )
     print("tuned:", json.dumps(report["tuned_params"]))
+    for name, status in report["nominal_scenario_status"].items():
+        if status != "finished":
+            print(
+                f"nmp-jax: the {name} scenario's nominal run did not finish ({status})",
+                file=sys.stderr,
+            )
     if "heldout" in report:
         h = report["heldout"]
         print(

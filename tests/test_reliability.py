@@ -240,7 +240,9 @@ def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
     assert cli.main(["simulate", "--config", str(out / "tuned.toml"), "--out", str(sim)]) == 0
     with np.load(sim) as r:
         rms = np.sqrt(np.mean((r["y_ref"] - r["y"]) ** 2))
+        status = str(r["status"])
     np.testing.assert_allclose(report["nominal_scenario_rms"]["tuned"], rms, rtol=1e-10)
+    assert report["nominal_scenario_status"]["tuned"] == status == "finished"
     for fig in ("loss.png", "responses.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
     # state.npz keeps the mode: resuming in another names `mode`, and "auto" resumes in

@@ -341,6 +341,8 @@ def test_batch_draws_that_would_zero_a_gradient_are_named():
         (dict(key=1.5), "key"),
         (dict(weights={"ise": 1.0}), "weights"),
         (dict(alpha="0.5", batch=2), "alpha"),
+        # nothing drawn and no noise: the runs of the batch would all be the same
+        (dict(batch=2), "batch"),
     ],
 )
 def test_bad_objective_arguments_are_named(kwargs, key):
@@ -348,6 +350,17 @@ def test_bad_objective_arguments_are_named(kwargs, key):
     with pytest.raises(nj.ScenarioError) as e:
         Objective(sc, tuple(tun), **kwargs)
     assert e.value.key == key
+
+
+def test_a_batch_of_noise_realisations_alone_is_a_robust_loss():
+    # no perturbation, but measurement noise: the runs differ in their noise
+    sc, tun = resolve_tunables(scenario(2.0), ["F"])
+    dist = dataclasses.replace(sc.disturbance, noise_std=jnp.asarray(0.01))
+    noisy = dataclasses.replace(sc, disturbance=dist)
+    theta = initial_theta(noisy, tun)
+    one = Objective(noisy, tuple(tun), batch=2)._batch_run()
+    losses = np.asarray(jax.jit(jax.vmap(one, (None, 0)))(theta, jnp.arange(2)))
+    assert np.all(np.isfinite(losses)) and abs(losses[0] - losses[1]) > 1e-9 * abs(losses[0])
 
 
 def test_bad_theta_and_optimizer_are_named(all_params):
