@@ -37,13 +37,18 @@ def stack_scalars(*xs: Array) -> Array:
 
 def finite_or_none(x: Any) -> Any:
     """``x`` for JSON, which has no inf or NaN: a non-finite number becomes ``None``,
-    through dicts and lists; numbers (arrays of size 1 too) become floats, ints and
-    strings stay as they are."""
+    through dicts, lists and arrays (which become nested lists); numbers become floats,
+    integer and boolean scalars (numpy's too) ints and bools, strings stay as they are."""
     if isinstance(x, dict):
         return {k: finite_or_none(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [finite_or_none(v) for v in x]
     if x is None or isinstance(x, (str, bool, int)):
         return x
-    v = float(np.asarray(x))
+    a = np.asarray(x)
+    if a.ndim:
+        return finite_or_none(a.tolist())
+    if a.dtype.kind in "biu":
+        return a.item()
+    v = float(a)
     return v if math.isfinite(v) else None

@@ -364,7 +364,7 @@ class Objective(eqx.Module):
                 )
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         std = self.scenario.disturbance.noise_std
-        no_noise = std is None or (not isinstance(std, jax.core.Tracer) and float(std) == 0)
+        no_noise = std is None or (not isinstance(std, jax.core.Tracer) and not np.any(std))
         if self.batch > 1 and not plan.draws and no_noise:
             raise ScenarioError(
                 "batch",

@@ -358,6 +358,10 @@ def test_a_batch_of_noise_realisations_alone_is_a_robust_loss():
     dist = dataclasses.replace(sc.disturbance, noise_std=jnp.asarray(0.01))
     noisy = dataclasses.replace(sc, disturbance=dist)
     theta = initial_theta(noisy, tun)
+    quiet = dataclasses.replace(sc, disturbance=dataclasses.replace(dist, noise_std=0.0))
+    with pytest.raises(nj.ScenarioError) as e:
+        Objective(quiet, tuple(tun), batch=2)
+    assert e.value.key == "batch"
     one = Objective(noisy, tuple(tun), batch=2)._batch_run()
     losses = np.asarray(jax.jit(jax.vmap(one, (None, 0)))(theta, jnp.arange(2)))
     assert np.all(np.isfinite(losses)) and abs(losses[0] - losses[1]) > 1e-9 * abs(losses[0])
@@ -385,9 +389,12 @@ def test_history_json_writes_non_finite_numbers_as_null():
 
     h = {"loss": [0.5, float("inf")], "params": [{"F": float("nan"), "Q": [[1.0, -float("inf")]]}]}
     h["step"], h["mode"], h["g"] = 3, "forward", np.float64(2.5)
+    h["N"], h["n"], h["ok"] = jnp.array([[1.0, jnp.nan]]), np.int64(7), np.bool_(True)
     text = json.dumps(finite_or_none(h), allow_nan=False)  # strict JSON, or this raises
     assert json.loads(text) == {
         "loss": [0.5, None],
         "params": [{"F": None, "Q": [[1.0, None]]}],
         **{"step": 3, "mode": "forward", "g": 2.5},
+        **{"N": [[1.0, None]], "n": 7, "ok": True},
     }
+    assert type(finite_or_none(np.int64(7))) is int
