@@ -210,6 +210,19 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     return SweepPlan(tuple(draws), tuple(grids), variants, n)
 
 
+def draw_varies(p: Perturbation, nominal: Any) -> bool:
+    """Whether the random draw ``p`` of a setting whose nominal value is ``nominal`` can
+    differ between runs (a zero spread draws one value for every run). A traced
+    ``nominal`` counts as varying: its value is not known."""
+    if p.kind == "uniform" and p.relative is None:
+        return p.high != p.low
+    if p.kind == "normal" and p.std is not None:
+        return p.std != 0
+    if isinstance(nominal, jax.core.Tracer):
+        return True
+    return bool(p.relative != 0 and np.any(np.asarray(nominal) != 0))
+
+
 def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
     dtype = jnp.result_type(nominal)
     if jnp.issubdtype(dtype, jnp.integer):

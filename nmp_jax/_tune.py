@@ -30,7 +30,7 @@ import optax
 from ._fields import finite_or_none
 from ._scenario import Scenario, ScenarioError, build, require_int
 from ._simulate import CHECKPOINTING, Result, Status, simulate
-from ._sweep import Perturbation, _get, _set, make_plan, perturbed
+from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
 
 # -- losses -----------------------------------------------------------------------------
 
@@ -365,12 +365,15 @@ class Objective(eqx.Module):
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         std = self.scenario.disturbance.noise_std
         no_noise = std is None or (not isinstance(std, jax.core.Tracer) and not np.any(std))
-        if self.batch > 1 and not plan.draws and no_noise:
+        # a draw of zero spread (relative = 0, std = 0, low = high) draws nothing
+        varies = any(draw_varies(p, _get(self.scenario, path)) for path, p in plan.draws)
+        if self.batch > 1 and not varies and no_noise:
             raise ScenarioError(
                 "batch",
-                f"is {self.batch}, but no perturbation draws anything and the scenario "
-                "has no measurement noise, so every run would be the same; give "
-                "perturbations (or noise), or set batch to 0",
+                f"is {self.batch}, but no perturbation varies between runs (none is "
+                "given, or each has a zero spread) and the scenario has no measurement "
+                "noise, so every run would be the same; give perturbations that vary "
+                "(or noise), or set batch to 0",
             )
         tuned = {t.path for t in self.tunables}
         for path, p in plan.draws:

@@ -269,6 +269,24 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def _nominal_summary(results: dict) -> dict:
+    """The RMS tracking error and status of each named run (``{"default": r, "tuned":
+    r}``) for ``report.json``; a run that did not finish is also said on stderr. The
+    RMS is over the samples before a divergence, so the status goes with it."""
+    import nmp_jax as nj
+
+    for name, r in results.items():
+        if r.status_name != "finished":
+            print(
+                f"nmp-jax: the {name} scenario's nominal run did not finish ({r.status_name})",
+                file=sys.stderr,
+            )
+    return {
+        "nominal_scenario_rms": {k: float(nj.tracking_rms(r)) for k, r in results.items()},
+        "nominal_scenario_status": {k: r.status_name for k, r in results.items()},
+    }
+
+
 def cmd_tune(args) -> int:
     import optax
 
@@ -367,12 +385,7 @@ def cmd_tune(args) -> int:
         "steps": len(result.history["loss"]),
         "initial_params": result.history["params"][0],
         "tuned_params": nj._tune.parameter_values(result.tunables, chosen_theta),
-        # the RMS is over the samples before a divergence, so the status goes with it
-        "nominal_scenario_rms": {
-            "default": float(nj.tracking_rms(before)),
-            "tuned": float(nj.tracking_rms(after)),
-        },
-        "nominal_scenario_status": {"default": before.status_name, "tuned": after.status_name},
+        **_nominal_summary({"default": before, "tuned": after}),
     }
     if args.heldout:
         train = range(args.batch) if args.batch else ()
@@ -385,12 +398,6 @@ def cmd_tune(args) -> int:
         f"loss {report['initial_loss']:.5g} -> {report['final_loss']:.5g} in {report['steps']} steps"
     )
     print("tuned:", json.dumps(report["tuned_params"]))
-    for name, status in report["nominal_scenario_status"].items():
-        if status != "finished":
-            print(
-                f"nmp-jax: the {name} scenario's nominal run did not finish ({status})",
-                file=sys.stderr,
-            )
     if "heldout" in report:
         h = report["heldout"]
         print(

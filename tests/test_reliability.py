@@ -262,6 +262,28 @@ def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_cli_tune_reports_a_nominal_run_that_did_not_finish(capsys):
+    # a command of 30 drives plant (27) into finite escape (as in test_tune): report.json
+    # gives each run's status beside an RMS over the samples before the divergence
+    # (against the trace), as strict JSON, and stderr names the run that did not finish
+    sc = nj.Scenario()
+    sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=3.0))
+    bad = eqx.tree_at(lambda s: s.command.amplitude, sc, jnp.asarray(30.0))
+    runs = {"default": nj.run(sc), "tuned": nj.run(bad)}
+    capsys.readouterr()
+    summary = json.loads(json.dumps(cli._nominal_summary(runs), allow_nan=False))
+    err = capsys.readouterr().err
+    assert summary["nominal_scenario_status"] == {"default": "finished", "tuned": "diverged"}
+    assert err.strip() == "nmp-jax: the tuned scenario's nominal run did not finish (diverged)"
+    for name, r in runs.items():
+        before = np.asarray(r.t) < float(r.t_diverged)  # inf: every sample
+        e = (np.asarray(r.y_ref) - np.asarray(r.y))[before]
+        assert 0 < before.sum() < len(before) if name == "tuned" else before.all()
+        np.testing.assert_allclose(
+            summary["nominal_scenario_rms"][name], np.sqrt(np.mean(e**2)), rtol=1e-12
+        )
+
+
 def test_cli_tune_modes_are_the_librarys():
     sub = next(a for a in cli.make_parser()._actions if isinstance(a, argparse._SubParsersAction))
     (mode,) = [a for a in sub.choices["tune"]._actions if a.dest == "mode"]

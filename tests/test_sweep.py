@@ -17,7 +17,7 @@ import pytest
 from helpers import assert_same_runs
 
 import nmp_jax as nj
-from nmp_jax._sweep import Perturbation, summarize, sweep, wilson_interval
+from nmp_jax._sweep import Perturbation, _draw, draw_varies, summarize, sweep, wilson_interval
 
 SHORT_TOML = """
 [simulation]
@@ -332,3 +332,27 @@ def test_structural_variants_compile_one_loop_each():
         np.testing.assert_allclose(
             float(nj.tracking_rms(nj.run(sc))), r.runs["nn_rms_error"][v == vi][0], rtol=1e-10
         )
+
+
+@pytest.mark.parametrize(
+    "p,nominal",
+    [
+        (Perturbation("a", "uniform", relative=0.2), 0.9),
+        (Perturbation("a", "uniform", relative=0.2), 0.0),  # a relative draw of zero
+        (Perturbation("a", "uniform", relative=0.0), 0.9),
+        (Perturbation("a", "uniform", low=1.0, high=1.0), 0.9),
+        (Perturbation("a", "uniform", low=0.5, high=2.0), 0.0),
+        (Perturbation("a", "normal", std=0.0), 0.9),
+        (Perturbation("a", "normal", mean=1.0, std=0.1), 0.0),
+        (Perturbation("a", "normal", relative=0.1), 0.0),
+        (Perturbation("a", "normal", relative=0.1), -2.0),
+    ],
+)
+def test_draw_varies_says_whether_two_draws_differ(p, nominal):
+    # against the draws themselves: two runs' keys
+    x = jax.numpy.asarray(nominal, dtype=float)
+    a, b = (float(_draw(x, p, jax.random.PRNGKey(i))) for i in (1, 2))
+    assert draw_varies(p, x) == (a != b)
+    # traced, a relative draw's spread is unknown: it may vary
+    traced = bool(jax.jit(lambda v: jax.numpy.asarray(draw_varies(p, v)))(x))
+    assert traced == (a != b or p.relative is not None)

@@ -333,6 +333,9 @@ def test_batch_draws_that_would_zero_a_gradient_are_named():
         assert p.path in str(e.value)
 
 
+AMP = "command.amplitude"
+
+
 @pytest.mark.parametrize(
     "kwargs,key",
     [
@@ -343,6 +346,10 @@ def test_batch_draws_that_would_zero_a_gradient_are_named():
         (dict(alpha="0.5", batch=2), "alpha"),
         # nothing drawn and no noise: the runs of the batch would all be the same
         (dict(batch=2), "batch"),
+        # draws of zero spread draw nothing either
+        (dict(batch=2, perturbations=(Perturbation("plant.*", relative=0.0),)), "batch"),
+        (dict(batch=2, perturbations=(Perturbation(AMP, "normal", std=0.0),)), "batch"),
+        (dict(batch=2, perturbations=(Perturbation(AMP, low=1.0, high=1.0),)), "batch"),
     ],
 )
 def test_bad_objective_arguments_are_named(kwargs, key):
