@@ -78,8 +78,16 @@ def _best_scan(row: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     return best, row[best]
 
 
+def loss_label(row: dict[str, Any]) -> str:
+    """The loss of a gradient row: ``single run`` or ``batch 64 robust mean`` / ``cvar``
+    (rows from before the CVaR cases were the mean)."""
+    return (
+        f"batch {row['batch']} robust {row.get('robust', 'mean')}" if row["batch"] else "single run"
+    )
+
+
 def _case_label(g: dict[str, Any]) -> str:
-    return f"{'batch ' + str(g['batch']) if g['batch'] else 'single'}, {ck_label(g)}"
+    return f"{loss_label(g)}, {ck_label(g)}"
 
 
 def pool_summary(pool: dict[str, Any] | None) -> dict[str, Any] | None:
@@ -99,7 +107,7 @@ def pool_summary(pool: dict[str, Any] | None) -> dict[str, Any] | None:
         grad = {}
         for i, g in enumerate(runs[0]["gradient"]):
             grad[_case_label(g)] = {
-                "batch": g["batch"], "scheme": ck_label(g),
+                "batch": g["batch"], "loss": loss_label(g), "scheme": ck_label(g),
                 "ratio": float(np.median([r["gradient"][i]["ratio"] for r in runs])),
                 "gradient_s": float(np.median([r["gradient"][i]["gradient"]["median_s"] for r in runs])),
                 "forward_s": float(np.median([r["gradient"][i]["forward"]["median_s"] for r in runs])),
@@ -193,21 +201,24 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         )
     grad = res.get("gradient", {}).get("cost", {}).get("rows", [])
     if grad:
-        cases = [(g["batch"], ck_label(g), "default pool", g["ratio"]) for g in grad]
+        cases = [(loss_label(g), ck_label(g), "default pool", g["ratio"]) for g in grad]
         if one:
-            cases += [(g["batch"], g["scheme"], "one pool thread", g["ratio"])
+            cases += [(g.get("loss", loss_label(g)), g["scheme"], "one pool thread", g["ratio"])
                       for g in one["gradient"].values()]  # fmt: skip
-        # a user picks the scheme and the pool: the best of each loss (one run, batch 64)
-        best: dict[int, tuple] = {}
+        # a user picks the scheme and the pool: the best of each loss (one run, batch 64
+        # mean, batch 64 CVaR)
+        best: dict[str, tuple] = {}
         for c in cases:
             if c[0] not in best or c[3] < best[c[0]][3]:
                 best[c[0]] = c
         parts = [
-            f"{'one run' if not b else f'batch {b}'}: best {_fmt(r)}x ({scheme}, {pool})"
-            for b, scheme, pool, r in (best[k] for k in sorted(best))
+            f"{loss}: best {_fmt(r)}x ({scheme}, {pool})"
+            for loss, scheme, pool, r in (
+                best[k] for k in sorted(best, key=lambda k: (k != "single run", k))
+            )
         ]
-        parts += [f"{_fmt(r)}x ({'single' if not b else f'batch {b}'}, {scheme}, {pool})"
-                  for b, scheme, pool, r in cases]  # fmt: skip
+        parts += [f"{_fmt(r)}x ({loss}, {scheme}, {pool})"
+                  for loss, scheme, pool, r in cases]  # fmt: skip
         add("gradient <= 4x forward", "; ".join(parts), all(c[3] <= 4 for c in best.values()))
     mem = res.get("memory", {}).get("rows", [])
     schemes: dict[str, list] = {}
@@ -504,7 +515,7 @@ def markdown(res: dict[str, Any]) -> str:
         rows = []
         for r in g["cost"]["rows"]:
             rows.append([
-                "single run" if not r["batch"] else f"batch {r['batch']} robust mean", ck_label(r), f"{r['t1']:g}",
+                loss_label(r), ck_label(r), f"{r['t1']:g}",
                 _ms(r["forward"]["median_s"]), _ms(r["gradient"]["median_s"]), _fmt(r["ratio"]),
                 _fmt(r["forward"]["compile_s"]), _fmt(r["gradient"]["compile_s"]), _fmt(r["gradient_finite"]),
             ])  # fmt: skip

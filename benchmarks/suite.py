@@ -51,7 +51,7 @@ class Settings:
     throughput_repeats: int
     batch_last: bool  # also time the hand-written scan in the batch-last layout
     grad_t1: float
-    # (batch, checkpoints, scheme[, mode]); mode "reverse" unless "forward" is given
+    # (batch, checkpoints, scheme[, mode[, robust]]); mode "reverse", robust "mean" unless given
     grad_cases: tuple[tuple, ...]
     mem_horizons: tuple[float, ...]
     mem_checkpoints: tuple[tuple, ...]  # (checkpoints, scheme[, mode])
@@ -87,14 +87,16 @@ class Settings:
             batches_f32=tuple(4**i for i in range(8)), throughput_steps=1_000_000, throughput_repeats=3,
             batch_last=True, grad_t1=90.0,
             grad_cases=((0, "auto", "blocks"), (64, "auto", "blocks"), (0, None, "blocks"), (64, None, "blocks"), (0, 64, "treeverse"),
-                        (0, None, "blocks", "forward"), (64, None, "blocks", "forward")),
+                        (0, None, "blocks", "forward"), (64, None, "blocks", "forward"),
+                        (64, "auto", "blocks", "reverse", "cvar"), (64, None, "blocks", "forward", "cvar")),
             mem_horizons=(90.0, 270.0, 900.0),
             mem_checkpoints=(("auto", "blocks"), (None, "blocks"), (64, "treeverse"), (None, "blocks", "forward")),
             sweep_t1=90.0,
             sweep_chunk=256, sweep_chunks=4, sweep_n_chunks=(2, 8, 40), run_with_build=True, nmp_xla_flops=True,
             profile_batches=(1, 1024), pool_batches=(64, 1024),
             pool_grad_cases=((0, "auto", "blocks"), (0, None, "blocks"), (64, "auto", "blocks"),
-                             (0, None, "blocks", "forward"), (64, None, "blocks", "forward")),
+                             (0, None, "blocks", "forward"), (64, None, "blocks", "forward"),
+                             (64, "auto", "blocks", "reverse", "cvar"), (64, None, "blocks", "forward", "cvar")),
             pool_repeats=2, sharded_batches=(256, 1024, 4096, 16384),
         )  # fmt: skip
 
@@ -571,10 +573,16 @@ def throughput_sharded(params: dict[str, Any]) -> dict[str, Any]:
 
 
 def _gradient_case(
-    s: Settings, batch: int, ck: int | str | None, scheme: str, mode: str = "reverse"
+    s: Settings,
+    batch: int,
+    ck: int | str | None,
+    scheme: str,
+    mode: str = "reverse",
+    robust: str = "mean",
 ) -> dict[str, Any]:
-    """One (batch, checkpoints, checkpointing, mode) case of :func:`gradient_cost`
-    (forward mode ignores the checkpoints)."""
+    """One (batch, checkpoints, checkpointing, mode, robust loss) case of
+    :func:`gradient_cost` (forward mode ignores the checkpoints; the CVaR is at the
+    default ``alpha``)."""
     import jax
 
     from nmp_jax import _tune as T
@@ -583,7 +591,7 @@ def _gradient_case(
     sc, tun = T.resolve_tunables(example(s.grad_t1), ["F", "G", "k"])
     obj = T.Objective(
         sc, tuple(tun), perturbations=tuple(default_perturbations(sc)) if batch else (),
-        batch=batch, checkpoints=ck, checkpointing=scheme,
+        batch=batch, robust=robust if batch else "mean", checkpoints=ck, checkpointing=scheme,
     )  # fmt: skip
     theta = T.initial_theta(sc, tun)
     fwd = jax.jit(lambda th: obj(th))
@@ -597,7 +605,7 @@ def _gradient_case(
     finite = bool(all(np.all(np.isfinite(np.asarray(v))) for v in g.values()))
     row = {
         "batch": batch, "checkpoints": ck, "checkpointing": scheme, "mode": mode,
-        "t1": s.grad_t1, "tunables": ["F", "G", "k"],
+        "robust": obj.robust, "alpha": obj.alpha if batch else None, "t1": s.grad_t1, "tunables": ["F", "G", "k"],
         "loss": float(loss), "gradient_finite": finite,
         "forward": t["forward"].to_json(), "gradient": t["gradient"].to_json(),
         "ratio": t["gradient"].median / t["forward"].median,
@@ -609,7 +617,7 @@ def _gradient_case(
 
 def gradient_cost(s: Settings) -> dict[str, Any]:
     """Time of ``value_and_grad`` of the tuning objective over the time of the objective
-    alone, for a single run and a batch-64 robust (mean) loss, tuning ``F, G, k``."""
+    alone, for a single run and a batch-64 robust loss (mean, CVaR), tuning ``F, G, k``."""
     return {"rows": [_gradient_case(s, *case) for case in s.grad_cases]}
 
 

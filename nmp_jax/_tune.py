@@ -92,8 +92,13 @@ def cvar(losses: jax.Array, alpha: float) -> jax.Array:
     """Conditional value at risk: the mean of the worst ``alpha`` fraction of ``losses``."""
     if not 0 < alpha <= 1:
         raise ValueError(f"`alpha` must lie in (0, 1], got {alpha}.")
-    k = max(1, int(math.ceil(alpha * losses.shape[0])))
-    return jnp.mean(jnp.sort(losses)[-k:])
+    return jnp.mean(jnp.sort(losses)[-cvar_count(losses.shape[0], alpha) :])
+
+
+def cvar_count(n: int, alpha: float) -> int:
+    """How many of ``n`` losses the CVaR at ``alpha`` averages: ``ceil(alpha n)``, at
+    least one."""
+    return max(1, int(math.ceil(alpha * n)))
 
 
 # -- parameters -------------------------------------------------------------------------
@@ -415,16 +420,17 @@ class Objective(eqx.Module):
         """The robust loss of the batch's ``losses``: their mean or CVaR."""
         return jnp.mean(losses) if self.robust == "mean" else cvar(losses, self.alpha)
 
+    def _batch_losses(self, theta: dict[str, jax.Array], runs: jax.Array) -> jax.Array:
+        """The losses of the batch's runs ``runs`` (indices)."""
+        # theta is given a batch axis, so that reverse mode sums its cotangent over the
+        # batch once, after the scan, rather than at every step inside it
+        b = lambda a: jnp.broadcast_to(a, (runs.shape[0], *jnp.shape(a)))
+        return jax.vmap(self._batch_run())(jax.tree_util.tree_map(b, theta), runs)
+
     def __call__(self, theta: dict[str, jax.Array]) -> jax.Array:
         if not self.batch:
             return self.run_loss(apply_theta(self.scenario, self.tunables, theta))
-        # theta is given a batch axis, so that reverse mode sums its cotangent over the
-        # batch once, after the scan, rather than at every step inside it
-        b = lambda a: jnp.broadcast_to(a, (self.batch, *jnp.shape(a)))
-        losses = jax.vmap(self._batch_run())(
-            jax.tree_util.tree_map(b, theta), jnp.arange(self.batch)
-        )
-        return self._aggregate(losses)
+        return self._aggregate(self._batch_losses(theta, jnp.arange(self.batch)))
 
 
 @eqx.filter_jit
@@ -497,32 +503,47 @@ def _for_mode(objective: Objective, mode: str) -> Objective:
 
 
 def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str):
-    if mode == "reverse":
-        return jax.value_and_grad(lambda th: objective(th))(theta)
-    flat, unravel = jax.flatten_util.ravel_pytree(theta)
-
-    def with_aux(f):
-        # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
-        # separate objective(theta) was not merged by XLA: 5.4x instead of 4.5x forward)
-        def g(v, *args):
-            loss = f(unravel(v), *args)
-            return loss, loss
-
-        return g
-
     if not objective.batch:
-        jac, loss = jax.jacfwd(with_aux(objective), has_aux=True)(flat)
+        if mode == "reverse":
+            return jax.value_and_grad(lambda th: objective(th))(theta)
+        flat, unravel = jax.flatten_util.ravel_pytree(theta)
+        jac, loss = jax.jacfwd(_with_aux(lambda v: objective(unravel(v))), has_aux=True)(flat)
         return loss, unravel(jac)
-    # a batch: each run's tangents (its Jacobian), then the chain rule through the
-    # robust aggregate. The tangent axis then sits inside the batch axis, so the
-    # products keep it there without transposes (measured: 1.05-1.07x faster at 64)
-    one = with_aux(objective._batch_run())
-    jacs, losses = jax.vmap(lambda i: jax.jacfwd(one, has_aux=True)(flat, i))(
-        jnp.arange(objective.batch)
-    )
-    loss, pullback = jax.vjp(objective._aggregate, losses)
-    (weights,) = pullback(jnp.ones_like(loss))
-    return loss, unravel(weights @ jacs)
+    runs = jnp.arange(objective.batch)
+    if objective.robust == "mean":
+        return _runs_value_and_grad(objective, theta, mode, runs)
+    # CVaR: its gradient is the mean of the worst runs' gradients (the tail, where that
+    # is unique), so the batch runs forward once and only the ceil(alpha B) runs of the
+    # tail are differentiated. `argsort` is stable, as is the permutation that
+    # differentiates `jnp.sort` in `cvar`, so ties pick the same runs.
+    losses = objective._batch_losses(theta, runs)  # as objective(theta)
+    tail = jnp.argsort(losses)[-cvar_count(objective.batch, objective.alpha) :]
+    _, g = _runs_value_and_grad(objective, theta, mode, tail)
+    return objective._aggregate(losses), g
+
+
+def _with_aux(f):
+    # the loss as jacfwd's aux: the primal is computed once, beside the tangents (a
+    # separate objective(theta) was not merged by XLA: 5.4x instead of 4.5x forward)
+    def g(*args):
+        loss = f(*args)
+        return loss, loss
+
+    return g
+
+
+def _runs_value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str, runs):
+    """The mean loss of the batch's ``runs`` (indices) and its gradient."""
+    if mode == "reverse":
+        return jax.value_and_grad(lambda th: jnp.mean(objective._batch_losses(th, runs)))(theta)
+    one = objective._batch_run()
+    # each run's tangents (its Jacobian), then their mean. The tangent axis then sits
+    # inside the batch axis, so the products keep it there without transposes
+    # (measured: 1.05-1.07x faster at 64)
+    flat, unravel = jax.flatten_util.ravel_pytree(theta)
+    per_run = _with_aux(lambda v, i: one(unravel(v), i))
+    jacs, losses = jax.vmap(lambda i: jax.jacfwd(per_run, has_aux=True)(flat, i))(runs)
+    return jnp.mean(losses), unravel(jnp.mean(jacs, axis=0))
 
 
 _gradient = eqx.filter_jit(_value_and_grad)
@@ -549,6 +570,9 @@ def gradient(
         with the horizon and the checkpoints are not used (treeverse checkpointing has
         no forward-mode rule: an error). Faster for a handful of parameters (``F, G,
         k``, 90 s: see the README's benchmarks). ``"auto"``: :func:`resolve_mode`.
+        Over a CVaR, either mode runs the batch forward once and differentiates only
+        its tail, the worst ``ceil(alpha batch)`` runs, whose gradients' mean is the
+        CVaR's gradient.
 
     Returns
     -------

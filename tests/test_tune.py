@@ -241,12 +241,13 @@ def test_robust_batch_and_heldout_are_disjoint():
     draws = [nj._sweep.perturbed(sc, plan, i, key) for i in range(4)]
     singles = [float(nj.run(d[0]).metrics.sum_e2) * sc.sample_period for d in draws]
     np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-10)
-    # forward mode through the batch (each run's tangents, then the chain rule through
-    # the CVaR) against finite differences of the robust loss
-    l_fwd, g_fwd = gradient(obj, theta, mode="forward")
-    assert float(l_fwd) == pytest.approx(float(value(obj, theta)), rel=1e-12)
+    # the gradient differentiates only the CVaR's tail (the worst 2 runs of 4), in both
+    # modes: against finite differences of the robust loss
     fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
-    assert abs(float(g_fwd["network.F"]) - fd) <= 1e-6 * abs(fd), (g_fwd, fd)
+    for mode in ("forward", "reverse"):
+        loss, g = gradient(obj, theta, mode=mode)
+        assert float(loss) == pytest.approx(float(value(obj, theta)), rel=1e-12)
+        assert abs(float(g["network.F"]) - fd) <= 1e-6 * abs(fd), (mode, g, fd)
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
@@ -313,17 +314,18 @@ def test_batch_draws_that_would_zero_a_gradient_are_named():
     with pytest.raises(nj.ScenarioError, match="draws it afresh"):
         Objective(sc, tuple(tun), perturbations=(fixed_mean,), batch=2)
     # a relative draw keeps the dependence on the tuned value: the gradient is that of
-    # central differences, and not zero
+    # central differences (of the batch's mean loss, in both modes), and not zero
     relative = Perturbation("command.amplitude", "uniform", relative=0.2)
     sc1, tun1 = resolve_tunables(scenario(0.5), ["amplitude"])
     obj = Objective(sc1, tuple(tun1), perturbations=(relative,), batch=2, checkpoints=None)
     theta = initial_theta(sc1, tun1)
-    g = float(gradient(obj, theta)[1]["command.amplitude"])
     h = 1e-4
     at = lambda d: float(value(obj, {"command.amplitude": theta["command.amplitude"] + d}))
     fd = (at(h) - at(-h)) / (2 * h)
-    assert abs(g) > 1e-12
-    np.testing.assert_allclose(g, fd, rtol=1e-6)
+    for mode in ("reverse", "forward"):
+        g = float(gradient(obj, theta, mode=mode)[1]["command.amplitude"])
+        assert abs(g) > 1e-12
+        np.testing.assert_allclose(g, fd, rtol=1e-6, err_msg=mode)
     # grids and structural variants do not spread over a tuning batch as in `sweep`
     grid = Perturbation("plant.z1_z1", "grid", values=(1.0, 2.0))
     variants = Perturbation("observer.variant", "structural", values=("printed", "known_input"))
