@@ -124,6 +124,10 @@ def _get(tree: Any, path: str) -> Any:
     return tree
 
 
+#: set by the sweep itself, a fresh noise realisation per run (see :func:`perturbed`)
+NOISE_SEED = "disturbance.noise_seed"
+
+
 def _numeric_paths(scenario: Scenario, path: str) -> list[str]:
     if path.endswith(".*"):
         base = path[:-2]
@@ -134,7 +138,14 @@ def _numeric_paths(scenario: Scenario, path: str) -> list[str]:
             if not f.metadata.get("static", False)
             and eqx.is_array(getattr(obj, f.name))
             and jnp.ndim(getattr(obj, f.name)) == 0
+            and f"{base}.{f.name}" != NOISE_SEED
         ]
+    if path == NOISE_SEED:
+        raise ScenarioError(
+            path,
+            "is set by the sweep itself, a fresh noise realisation for every run; it "
+            "cannot be perturbed",
+        )
     leaf = _get(scenario, path)
     if not eqx.is_array(leaf):
         raise ScenarioError(
@@ -212,15 +223,22 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
 
 def draw_varies(p: Perturbation, nominal: Any) -> bool:
     """Whether the random draw ``p`` of a setting whose nominal value is ``nominal`` can
-    differ between runs (a zero spread draws one value for every run). A traced
-    ``nominal`` counts as varying: its value is not known."""
+    differ between runs (a zero spread draws one value for every run), branch for
+    branch as :func:`_draw` draws. A relative draw of a traced ``nominal`` counts as
+    varying: its value is not known."""
+    if jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
+        if p.kind != "uniform" or p.relative is not None:
+            return True  # not a draw of an integer setting: `_draw` names it
+        return int(p.low) != int(p.high)
     if p.kind == "uniform" and p.relative is None:
         return p.high != p.low
     if p.kind == "normal" and p.std is not None:
         return p.std != 0
+    if p.relative == 0:
+        return False
     if isinstance(nominal, jax.core.Tracer):
         return True
-    return bool(p.relative != 0 and np.any(np.asarray(nominal) != 0))
+    return bool(np.any(np.asarray(nominal) != 0))
 
 
 def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
@@ -267,7 +285,7 @@ def perturbed(
     # a fresh noise realisation per run (used only if the scenario has noise)
     noise_key = jax.random.fold_in(run_key, len(plan.draws))
     seed = jax.random.randint(noise_key, (), 0, 2**31 - 1, jnp.int32)
-    scenario = _set(scenario, "disturbance.noise_seed", seed)
+    scenario = _set(scenario, NOISE_SEED, seed)
     params = jnp.stack(values) if values else jnp.zeros((0,))
     return scenario, params
 

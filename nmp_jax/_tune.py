@@ -98,7 +98,8 @@ def cvar(losses: jax.Array, alpha: float) -> jax.Array:
 def cvar_count(n: int, alpha: float) -> int:
     """How many of ``n`` losses the CVaR at ``alpha`` averages: ``ceil(alpha n)``, at
     least one."""
-    return max(1, int(math.ceil(alpha * n)))
+    # less a rounding margin: 0.07 * 100 is 7.000000000000001 in floating point
+    return max(1, math.ceil(alpha * n - 1e-9))
 
 
 # -- parameters -------------------------------------------------------------------------
@@ -370,8 +371,13 @@ class Objective(eqx.Module):
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         std = self.scenario.disturbance.noise_std
         no_noise = std is None or (not isinstance(std, jax.core.Tracer) and not np.any(std))
-        # a draw of zero spread (relative = 0, std = 0, low = high) draws nothing
-        varies = any(draw_varies(p, _get(self.scenario, path)) for path, p in plan.draws)
+        tuned = {t.path for t in self.tunables}
+        # a draw of zero spread (relative = 0, std = 0, low = high) draws nothing; a
+        # relative draw of a tuned setting varies once tuning moves it off zero
+        varies = any(
+            draw_varies(p, _get(self.scenario, path)) or (path in tuned and bool(p.relative))
+            for path, p in plan.draws
+        )
         if self.batch > 1 and not varies and no_noise:
             raise ScenarioError(
                 "batch",
@@ -380,7 +386,6 @@ class Objective(eqx.Module):
                 "noise, so every run would be the same; give perturbations that vary "
                 "(or noise), or set batch to 0",
             )
-        tuned = {t.path for t in self.tunables}
         for path, p in plan.draws:
             absolute = (p.kind == "uniform" and p.relative is None) or p.mean is not None
             if path in tuned and absolute:
@@ -510,15 +515,17 @@ def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str
         jac, loss = jax.jacfwd(_with_aux(lambda v: objective(unravel(v))), has_aux=True)(flat)
         return loss, unravel(jac)
     runs = jnp.arange(objective.batch)
-    if objective.robust == "mean":
-        return _runs_value_and_grad(objective, theta, mode, runs)
+    k = cvar_count(objective.batch, objective.alpha)
+    if objective.robust == "mean" or 4 * k > 3 * objective.batch:
+        # (a CVaR's tail of most of the batch: the forward pass below would cost more
+        # than the runs it spares, a run's gradient costing about 5 forward passes)
+        return _runs_value_and_grad(objective, theta, mode, runs, objective._aggregate)
     # CVaR: its gradient is the mean of the worst runs' gradients (the tail, where that
-    # is unique), so the batch runs forward once and only the ceil(alpha B) runs of the
-    # tail are differentiated. `argsort` is stable, as is the permutation that
-    # differentiates `jnp.sort` in `cvar`, so ties pick the same runs.
+    # is unique), so the batch runs forward once and only the k runs of the tail are
+    # differentiated. `argsort` is stable, as is the permutation that differentiates
+    # `jnp.sort` in `cvar`, so ties pick the same runs.
     losses = objective._batch_losses(theta, runs)  # as objective(theta)
-    tail = jnp.argsort(losses)[-cvar_count(objective.batch, objective.alpha) :]
-    _, g = _runs_value_and_grad(objective, theta, mode, tail)
+    _, g = _runs_value_and_grad(objective, theta, mode, jnp.argsort(losses)[-k:], jnp.mean)
     return objective._aggregate(losses), g
 
 
@@ -532,18 +539,20 @@ def _with_aux(f):
     return g
 
 
-def _runs_value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str, runs):
-    """The mean loss of the batch's ``runs`` (indices) and its gradient."""
+def _runs_value_and_grad(objective: Objective, theta, mode: str, runs, aggregate):
+    """``aggregate`` of the losses of the batch's ``runs`` (indices), and its gradient."""
     if mode == "reverse":
-        return jax.value_and_grad(lambda th: jnp.mean(objective._batch_losses(th, runs)))(theta)
+        return jax.value_and_grad(lambda th: aggregate(objective._batch_losses(th, runs)))(theta)
     one = objective._batch_run()
-    # each run's tangents (its Jacobian), then their mean. The tangent axis then sits
-    # inside the batch axis, so the products keep it there without transposes
-    # (measured: 1.05-1.07x faster at 64)
+    # each run's tangents (its Jacobian), then the chain rule through the aggregate. The
+    # tangent axis then sits inside the batch axis, so the products keep it there
+    # without transposes (measured: 1.05-1.07x faster at 64)
     flat, unravel = jax.flatten_util.ravel_pytree(theta)
     per_run = _with_aux(lambda v, i: one(unravel(v), i))
     jacs, losses = jax.vmap(lambda i: jax.jacfwd(per_run, has_aux=True)(flat, i))(runs)
-    return jnp.mean(losses), unravel(jnp.mean(jacs, axis=0))
+    loss, pullback = jax.vjp(aggregate, losses)
+    (weights,) = pullback(jnp.ones_like(loss))
+    return loss, unravel(weights @ jacs)
 
 
 _gradient = eqx.filter_jit(_value_and_grad)
@@ -572,7 +581,8 @@ def gradient(
         k``, 90 s: see the README's benchmarks). ``"auto"``: :func:`resolve_mode`.
         Over a CVaR, either mode runs the batch forward once and differentiates only
         its tail, the worst ``ceil(alpha batch)`` runs, whose gradients' mean is the
-        CVaR's gradient.
+        CVaR's gradient wherever that tail is unique (for a tail of more than 3/4 of
+        the batch, every run is differentiated instead).
 
     Returns
     -------

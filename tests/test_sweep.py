@@ -346,13 +346,28 @@ def test_structural_variants_compile_one_loop_each():
         (Perturbation("a", "normal", mean=1.0, std=0.1), 0.0),
         (Perturbation("a", "normal", relative=0.1), 0.0),
         (Perturbation("a", "normal", relative=0.1), -2.0),
+        (Perturbation("a", "normal", relative=0.0), -2.0),
+        # integer settings (seeds) draw integers in [int(low), int(high)]
+        (Perturbation("a", "uniform", low=0, high=0.5), np.int32(3)),
+        (Perturbation("a", "uniform", low=0, high=5), np.int32(3)),
     ],
 )
 def test_draw_varies_says_whether_two_draws_differ(p, nominal):
-    # against the draws themselves: two runs' keys
-    x = jax.numpy.asarray(nominal, dtype=float)
-    a, b = (float(_draw(x, p, jax.random.PRNGKey(i))) for i in (1, 2))
-    assert draw_varies(p, x) == (a != b)
-    # traced, a relative draw's spread is unknown: it may vary
+    # against the draws themselves: the runs of ten keys
+    x = jax.numpy.asarray(nominal)
+    draws = {float(_draw(x, p, jax.random.PRNGKey(i))) for i in range(10)}
+    assert draw_varies(p, x) == (len(draws) > 1)
+    # traced, a relative draw's spread is unknown (unless relative = 0): it may vary
     traced = bool(jax.jit(lambda v: jax.numpy.asarray(draw_varies(p, v)))(x))
-    assert traced == (a != b or p.relative is not None)
+    assert traced == (len(draws) > 1 or bool(p.relative))
+
+
+def test_the_noise_seed_is_the_sweeps_own():
+    # `perturbed` sets it for every run (a fresh noise realisation), so a draw of it
+    # would be overwritten: an error naming it, and a wildcard leaves it out
+    sc = nj.Scenario()
+    with pytest.raises(nj.ScenarioError) as e:
+        nj._sweep.make_plan(sc, [Perturbation("disturbance.noise_seed", low=0, high=9)], 2)
+    assert e.value.key == "disturbance.noise_seed"
+    plan = nj._sweep.make_plan(sc, [Perturbation("disturbance.*", relative=0.1)], 2)
+    assert plan.draws and "disturbance.noise_seed" not in plan.param_names

@@ -243,11 +243,23 @@ def test_robust_batch_and_heldout_are_disjoint():
     np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-10)
     # the gradient differentiates only the CVaR's tail (the worst 2 runs of 4), in both
     # modes: against finite differences of the robust loss
+    # and against JAX's derivative of the whole batch's CVaR (through `jnp.sort`)
     fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
+    whole = jax.jit(jax.grad(lambda th: obj(th)))(theta)["network.F"]
     for mode in ("forward", "reverse"):
         loss, g = gradient(obj, theta, mode=mode)
         assert float(loss) == pytest.approx(float(value(obj, theta)), rel=1e-12)
         assert abs(float(g["network.F"]) - fd) <= 1e-6 * abs(fd), (mode, g, fd)
+        np.testing.assert_allclose(g["network.F"], whole, rtol=1e-10, err_msg=mode)
+    # a tail of the whole batch (alpha = 1, the mean) differentiates every run
+    every = dataclasses.replace(obj, alpha=1.0)
+    np.testing.assert_allclose(
+        gradient(every, theta, mode="forward")[1]["network.F"],
+        jax.jit(jax.grad(lambda th: jnp.mean(every._batch_losses(th, jnp.arange(4)))))(theta)[
+            "network.F"
+        ],
+        rtol=1e-10,
+    )
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
@@ -262,6 +274,9 @@ def test_cvar_closed_form():
     x = jnp.array([3.0, 1.0, 4.0, 1.0, 5.0, 9.0, 2.0, 6.0])
     assert float(cvar(x, 0.25)) == pytest.approx((9 + 6) / 2)
     assert float(cvar(x, 1.0)) == pytest.approx(float(jnp.mean(x)))
+    # alpha n = 7 exactly, though 0.07 * 100 is 7.000000000000001 in floating point
+    y = jnp.arange(100.0)
+    assert float(cvar(y, 0.07)) == pytest.approx(np.mean(np.arange(93.0, 100.0)))
 
 
 @pytest.mark.parametrize(
@@ -326,6 +341,12 @@ def test_batch_draws_that_would_zero_a_gradient_are_named():
         g = float(gradient(obj, theta, mode=mode)[1]["command.amplitude"])
         assert abs(g) > 1e-12
         np.testing.assert_allclose(g, fd, rtol=1e-6, err_msg=mode)
+    # a relative draw of a tuned setting that starts at zero varies once it moves
+    sc0, tun0 = resolve_tunables(scenario(2.0), ["bias"])
+    sc0 = eqx.tree_at(lambda s: s.network.bias, sc0, jnp.asarray(0.0))
+    Objective(
+        sc0, tuple(tun0), perturbations=(Perturbation("network.bias", relative=0.2),), batch=2
+    )
     # grids and structural variants do not spread over a tuning batch as in `sweep`
     grid = Perturbation("plant.z1_z1", "grid", values=(1.0, 2.0))
     variants = Perturbation("observer.variant", "structural", values=("printed", "known_input"))
