@@ -224,9 +224,9 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
 def draw_varies(p: Perturbation, nominal: Any) -> bool:
     """Whether the random draw ``p`` of a setting whose nominal value is ``nominal`` can
     differ between runs (a zero spread draws one value for every run), branch for
-    branch as :func:`_draw` draws. A relative draw of a traced ``nominal`` counts as
-    varying: its value is not known."""
-    if jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
+    branch as :func:`_draw` draws. ``nominal`` traced or ``None`` (a real setting whose
+    value is not known, such as a tuned one): a relative draw of it counts as varying."""
+    if nominal is not None and jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
         if p.kind != "uniform" or p.relative is not None:
             return True  # not a draw of an integer setting: `_draw` names it
         return int(p.low) != int(p.high)
@@ -236,7 +236,7 @@ def draw_varies(p: Perturbation, nominal: Any) -> bool:
         return p.std != 0
     if p.relative == 0:
         return False
-    if isinstance(nominal, jax.core.Tracer):
+    if nominal is None or isinstance(nominal, jax.core.Tracer):
         return True
     return bool(np.any(np.asarray(nominal) != 0))
 

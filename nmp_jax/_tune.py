@@ -373,9 +373,9 @@ class Objective(eqx.Module):
         no_noise = std is None or (not isinstance(std, jax.core.Tracer) and not np.any(std))
         tuned = {t.path for t in self.tunables}
         # a draw of zero spread (relative = 0, std = 0, low = high) draws nothing; a
-        # relative draw of a tuned setting varies once tuning moves it off zero
+        # tuned setting's value is not known here (tuning moves it, off zero too)
         varies = any(
-            draw_varies(p, _get(self.scenario, path)) or (path in tuned and bool(p.relative))
+            draw_varies(p, None if path in tuned else _get(self.scenario, path))
             for path, p in plan.draws
         )
         if self.batch > 1 and not varies and no_noise:

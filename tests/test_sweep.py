@@ -360,6 +360,8 @@ def test_draw_varies_says_whether_two_draws_differ(p, nominal):
     # traced, a relative draw's spread is unknown (unless relative = 0): it may vary
     traced = bool(jax.jit(lambda v: jax.numpy.asarray(draw_varies(p, v)))(x))
     assert traced == (len(draws) > 1 or bool(p.relative))
+    if not jax.numpy.issubdtype(x.dtype, jax.numpy.integer):  # None: a float not known
+        assert draw_varies(p, None) == traced
 
 
 def test_the_noise_seed_is_the_sweeps_own():
