@@ -452,19 +452,28 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     else:
         x0, to_state, advance = _flat_path(loop, config, solver)
 
-    def sample_step(carry, k, record: bool):
-        x, buffer, u_before, status, t_div, metrics = carry
+    def observe(carry, k):
+        """The sample update at ``t_k``: ``(t, xt, buffer, held, alive)``."""
+        x, buffer, u_before, status, _, _ = carry
         t = (k * Ts).astype(dtype)
         xt = to_state(x)
-        # the sample update at t_k
         buffer, held = loop.sample(k, buffer, xt, u_before)
-        alive = status == Status.FINISHED
-        rec = None
-        if record:
-            rec = jax.tree_util.tree_map(
-                lambda a: jnp.where(alive, a, jnp.nan),
-                _record(loop, t, xt, loop.signals(t, xt, held)),
-            )
+        return t, xt, buffer, held, status == Status.FINISHED
+
+    def recorded(t, xt, held, alive, s=None):
+        s = loop.signals(t, xt, held) if s is None else s
+        return jax.tree_util.tree_map(
+            lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s)
+        )
+
+    def record_at(carry, k):
+        t, xt, _, held, alive = observe(carry, k)
+        return recorded(t, xt, held, alive)
+
+    def sample_step(carry, k, record: bool):
+        x, _, _, status, t_div, metrics = carry
+        t, xt, buffer, held, alive = observe(carry, k)
+        rec = recorded(t, xt, held, alive) if record else None
         # A dead run keeps stepping from a harmless state so that no inf/NaN enters
         # the computation (nor, under grad, its cotangents).
         x_in = _where(alive, x, x0)
@@ -498,11 +507,14 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
         return (step(c, k, record=False)[0], k + 1), None
 
     def save_block(carry, j):
-        # record at the block's first sample, then S - 1 samples without recording; the
-        # sample index is carried, not scanned over, so no array grows with S
-        carry, rec = step(carry, j * S, record=True)
-        if S > 1:
-            (carry, _), _ = scan(unrecorded, (carry, j * S + 1), None, length=S - 1)
+        if S == 1:
+            return step(carry, j, record=True)
+        # record at the block's first sample, then its S steps: the record is taken
+        # from the carry, so the step is compiled once (not a recorded copy and an
+        # unrecorded one); the sample index is carried, not scanned over, so no array
+        # grows with S
+        rec = jax.checkpoint(record_at, prevent_cse=False)(carry, j * S)
+        (carry, _), _ = scan(unrecorded, (carry, j * S), None, length=S)
         return carry, rec
 
     carry0 = (
@@ -514,15 +526,12 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
         RunningMetrics.zeros(dtype),
     )
     carry, recs = scan(save_block, carry0, jnp.arange(K // S))
-    x, buffer, u_before, status, t_div, metrics = carry
     # the final instant t1, with its own sample update
-    t = (jnp.asarray(K) * Ts).astype(dtype)
-    xt = to_state(x)
-    _, held = loop.sample(jnp.asarray(K), buffer, xt, u_before)
+    t, xt, _, held, alive = observe(carry, jnp.asarray(K))
+    status, t_div, metrics = carry[3:]
     s = loop.signals(t, xt, held)
-    alive = status == Status.FINISHED
     metrics = metrics.update(alive, t, s.y_ref - s.y, s.u, s.u_nn)
-    last = jax.tree_util.tree_map(lambda a: jnp.where(alive, a, jnp.nan), _record(loop, t, xt, s))
+    last = recorded(t, xt, held, alive, s)
     recs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
     # the time axis is known exactly, divergence or not
     recs["t"] = (jnp.arange(K // S + 1) * (S * Ts)).astype(dtype)
