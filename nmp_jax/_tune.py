@@ -628,14 +628,19 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
 # -- the optimiser loop -----------------------------------------------------------------
 
 
-@eqx.filter_jit
 def _tune_step(objective, optimizer, theta, opt_state, mode):
-    loss, g = _value_and_grad(objective, theta, mode)
+    # the gradient is :func:`gradient`'s own compiled program (one compile serves both),
+    # the update a small program of its own
+    loss, g = _gradient(objective, theta, mode)
+    return (*_update(optimizer, theta, opt_state, g), loss)
+
+
+@eqx.filter_jit
+def _update(optimizer, theta, opt_state, g):
     # a diverged run has a finite loss by construction; guard the update anyway
     g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
     updates, opt_state = optimizer.update(g, opt_state, theta)
-    gnorm = optax.tree.norm(g)
-    return optax.apply_updates(theta, updates), opt_state, loss, gnorm
+    return optax.apply_updates(theta, updates), opt_state, optax.tree.norm(g)
 
 
 @dataclasses.dataclass
@@ -788,7 +793,7 @@ def tune(
     best_theta = None
     t0 = time.perf_counter()
     for i in range(start, start if stopped else steps):
-        new_theta, new_opt_state, loss, gnorm = step(theta, opt_state)
+        new_theta, new_opt_state, gnorm, loss = step(theta, opt_state)
         loss = float(loss)
         theta_before = theta
         # the loss belongs to theta (before the update)

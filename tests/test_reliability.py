@@ -268,7 +268,7 @@ def test_cli_tune_reports_a_nominal_run_that_did_not_finish(capsys):
     # (against the trace), as strict JSON, and stderr names the run that did not finish
     sc = nj.Scenario()
     sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=3.0))
-    bad = eqx.tree_at(lambda s: s.command.amplitude, sc, jnp.asarray(30.0))
+    bad = eqx.tree_at(lambda s: s.command.amplitude, sc, jnp.asarray(30.0, float))
     runs = {"default": nj.run(sc), "tuned": nj.run(bad)}
     capsys.readouterr()
     summary = json.loads(json.dumps(cli._nominal_summary(runs), allow_nan=False))
@@ -698,7 +698,10 @@ for out in sys.argv[2:]:  # resume (or start) each folder, one compile for all
 """
 
 
+@pytest.mark.slow
 def test_killed_tuning_resumes_to_identical_results(tmp_path):
+    # slow: two fresh processes compile the tuning step; in-process resumes are in
+    # test_tune.py (test_interrupted_tuning_resumes_without_loss and the next)
     broken, whole = tmp_path / "broken", tmp_path / "whole"
     cmd = [sys.executable, "-c", TUNE_SCRIPT]
     killed = subprocess.run(cmd + ["2", str(broken)], capture_output=True, timeout=600)

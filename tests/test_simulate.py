@@ -542,12 +542,13 @@ def test_lowered_path_gradient_matches_flat_path_and_finite_differences():
 
 
 def test_block_checkpointing_with_recorded_samples_equals_the_plain_scan():
-    """Blocks over both scans of ``simulate``: 30 recorded blocks (6 checkpointed blocks
-    of 5, xs reshaped) each holding 9 unrecorded steps (4 blocks of 2 and a remainder of
-    1). The trajectory and a gradient through it equal the plain scan's."""
+    """Blocks over both scans of ``simulate``: 30 recorded blocks (3 checkpointed blocks
+    of 8, xs reshaped, and a remainder of 6) each holding its 10 steps (3 blocks of 3
+    and a remainder of 1). The trajectory and a gradient through it equal the plain
+    scan's."""
     loop = build_jit(paper_scenario())
     runs, grads = [], []
-    for ck in (None, 7):
+    for ck in (None, 4):
         cfg = nj.SimulationConfig(t1=3.0, save_every=10, checkpoints=ck)
         runs.append(nj.simulate(loop, cfg))
 

@@ -133,9 +133,8 @@ def _fgk(t1):
 
 
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
-    # 300 samples, the last 299 steps in the inner scan: "auto" (18 blocks: 17 of 17
-    # steps and a shorter last one of 10, the remainder path an integer count takes
-    # too) and treeverse with 7 checkpoints, against plain reverse mode; then XLA's
+    # 300 samples, all 300 steps in the inner scan: "auto" (18 blocks: 17 of 17 steps
+    # and a shorter last one of 11, the remainder path an integer count takes too) and treeverse with 7 checkpoints, against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
     # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.1x; a constant
@@ -161,7 +160,7 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
 def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
     obj, theta, _, _ = all_params
     # a large command drives plant (27) into finite escape
-    sc = eqx.tree_at(lambda s: s.command.amplitude, obj.scenario, jnp.asarray(30.0))
+    sc = eqx.tree_at(lambda s: s.command.amplitude, obj.scenario, jnp.asarray(30.0, float))
     obj = dataclasses.replace(obj, scenario=sc)
     r = nj.run(sc)
     assert r.status_name == "diverged"
@@ -222,35 +221,52 @@ def test_resuming_with_other_parameters_names_the_folder(tmp_path, all_params):
     assert info.value.key == "out" and "state.npz" in str(info.value)
 
 
-def test_robust_batch_and_heldout_are_disjoint():
-    perts = [Perturbation("command.amplitude", "uniform", low=0.5, high=1.5)]
+def _cvar_objective():
+    """A CVaR over the worst 2 of 4 runs, tuning F, and its draws' scenarios."""
+    perts = (Perturbation("command.amplitude", "uniform", low=0.5, high=1.5),)
     sc, tun = resolve_tunables(scenario(3.0), ["F"])
     obj = Objective(
-        sc,
-        tuple(tun),
-        perturbations=tuple(perts),
-        batch=4,
-        robust="cvar",
-        alpha=0.5,
-        checkpoints=None,
+        sc, tuple(tun), perturbations=perts, batch=4, robust="cvar", alpha=0.5, checkpoints=None
     )
-    theta = initial_theta(sc, tun)
-    # the robust loss is the mean of the worst half of the four training draws
     plan = nj._sweep.make_plan(sc, perts, 4)
-    key = jax.random.PRNGKey(0)
-    draws = [nj._sweep.perturbed(sc, plan, i, key) for i in range(4)]
+    draws = [nj._sweep.perturbed(sc, plan, i, jax.random.PRNGKey(0)) for i in range(4)]
+    return obj, initial_theta(sc, tun), draws
+
+
+def test_robust_batch_and_heldout_are_disjoint():
+    obj, theta, draws = _cvar_objective()
+    sc, perts = obj.scenario, list(obj.perturbations)
+    # the robust loss is the mean of the worst half of the four training draws
     singles = [float(nj.run(d[0]).metrics.sum_e2) * sc.sample_period for d in draws]
     np.testing.assert_allclose(float(value(obj, theta)), np.mean(sorted(singles)[-2:]), rtol=1e-10)
     # the gradient differentiates only the CVaR's tail (the worst 2 runs of 4), in both
-    # modes: against finite differences of the robust loss
-    # and against JAX's derivative of the whole batch's CVaR (through `jnp.sort`)
+    # modes: against finite differences of the robust loss (and against JAX's own
+    # derivative in the slow test below)
     fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
-    whole = jax.jit(jax.grad(lambda th: obj(th)))(theta)["network.F"]
     for mode in ("forward", "reverse"):
         loss, g = gradient(obj, theta, mode=mode)
         assert float(loss) == pytest.approx(float(value(obj, theta)), rel=1e-12)
         assert abs(float(g["network.F"]) - fd) <= 1e-6 * abs(fd), (mode, g, fd)
-        np.testing.assert_allclose(g["network.F"], whole, rtol=1e-10, err_msg=mode)
+    tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0, float))
+    with pytest.raises(ValueError, match="overlap"):
+        evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
+    ev = evaluate_heldout(sc, tuned, perts, 4, first_index=4, training_indices=range(4))
+    train_amps = np.array([float(d[1][0]) for d in draws])
+    held = nj.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
+    assert not set(np.round(train_amps, 12)) & set(np.round(held, 12))
+    assert ev["n"] == 4 and ev["draw_indices"] == [4, 7]
+
+
+@pytest.mark.slow
+def test_cvar_tail_gradient_equals_jax_derivative_through_sort():
+    # JAX's derivative of the whole batch's CVaR (through `jnp.sort`): two more compiles
+    # of the batch's reverse pass, so slow; the fast test above checks finite differences
+    obj, theta, _ = _cvar_objective()
+    whole = jax.jit(jax.grad(lambda th: obj(th)))(theta)["network.F"]
+    for mode in ("forward", "reverse"):
+        np.testing.assert_allclose(
+            gradient(obj, theta, mode=mode)[1]["network.F"], whole, rtol=1e-10
+        )
     # a tail of the whole batch (alpha = 1, the mean) differentiates every run
     every = dataclasses.replace(obj, alpha=1.0)
     np.testing.assert_allclose(
@@ -260,14 +276,6 @@ def test_robust_batch_and_heldout_are_disjoint():
         ],
         rtol=1e-10,
     )
-    tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0))
-    with pytest.raises(ValueError, match="overlap"):
-        evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
-    ev = evaluate_heldout(sc, tuned, perts, 4, first_index=4, training_indices=range(4))
-    train_amps = np.array([float(d[1][0]) for d in draws])
-    held = nj.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
-    assert not set(np.round(train_amps, 12)) & set(np.round(held, 12))
-    assert ev["n"] == 4 and ev["draw_indices"] == [4, 7]
 
 
 def test_cvar_closed_form():
