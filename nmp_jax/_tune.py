@@ -674,6 +674,10 @@ def tune(
 ) -> TuneResult:
     """Minimise ``objective`` with an optax optimiser.
 
+    Each step runs two compiled programs: the gradient, the very program
+    :func:`gradient` runs (so the two compile it once for an objective differentiated
+    in one mode), and the optimiser's update.
+
     Parameters
     ----------
     objective

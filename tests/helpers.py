@@ -14,9 +14,10 @@ across test modules of the same worker process.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import equinox as eqx
 import jax
@@ -501,3 +502,20 @@ def assert_same_runs(a: dict, b: dict, rtol: float = 0.0) -> None:
             np.testing.assert_allclose(a[k], b[k], rtol=rtol, atol=1e-14, err_msg=k)
         else:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@contextlib.contextmanager
+def compiled_programs() -> Iterator[list[str]]:
+    """The names of the programs XLA compiles inside the ``with`` block (``jit(f)``),
+    from JAX's own compile events."""
+    names: list[str] = []
+
+    def listen(event, duration, *, fun_name="", **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            names.append(str(fun_name))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)

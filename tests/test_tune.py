@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import compiled_programs
 
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation
@@ -172,9 +173,15 @@ def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
         assert np.all(np.isfinite(np.asarray(v)))
 
 
-def test_short_tuning_run_lowers_the_loss(tmp_path, all_params):
+def test_short_tuning_run_lowers_the_loss(tmp_path, all_params, monkeypatch):
     obj, _, _, _ = all_params
-    res = tune(obj, steps=4, optimizer=OPT, out=tmp_path, progress=False)
+    real, calls = nj._tune._gradient, []
+    monkeypatch.setattr(nj._tune, "_gradient", lambda *a: calls.append(a[2]) or real(*a))
+    with compiled_programs() as compiled:
+        res = tune(obj, steps=4, optimizer=OPT, out=tmp_path, progress=False)
+    # each step ran `gradient`'s program, the one the fixture compiled: not compiled again
+    assert calls == ["reverse"] * 4
+    assert not any("_value_and_grad" in c for c in compiled), compiled
     first, last = res.history["loss"][0], float(value(obj, res.theta))
     assert last < first
     # the tuned scenario is the tuned theta, and writes a TOML that loads back
