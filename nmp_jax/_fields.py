@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import math
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -17,6 +20,29 @@ def _to_float_array(x):
     if isinstance(x, (int, float)) and not isinstance(x, bool):
         return jnp.asarray(x, dtype=float)
     return x
+
+
+_F = TypeVar("_F", bound=Callable)
+
+
+def _strong(x):
+    if isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and x.weak_type:
+        return jnp.asarray(x, dtype=x.dtype)
+    return x
+
+
+def strongly_typed(fn: _F) -> _F:
+    """``fn`` with the weakly typed arrays among its arguments made strongly typed (the
+    same dtype and values) first. A weakly typed leaf (``jnp.asarray(2.0)``, as in
+    ``eqx.tree_at(..., jnp.asarray(2.0))``) has another abstract signature than the
+    strongly typed one it replaces, so a jitted ``fn`` would compile anew for it."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        args, kwargs = jax.tree_util.tree_map(_strong, (args, kwargs))
+        return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def numeric(default=None, **kwargs):

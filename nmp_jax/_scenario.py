@@ -26,7 +26,7 @@ from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
 from ._disturbance import Disturbance
-from ._fields import numeric
+from ._fields import numeric, strongly_typed
 from ._linear import eigenvalues
 from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
@@ -277,6 +277,7 @@ def build(
     )
 
 
+@strongly_typed
 @eqx.filter_jit
 def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
     """``simulate(build(scenario), scenario.simulation)``, as one jit-compiled function."""

@@ -27,6 +27,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, LoopState, Signals
+from ._fields import strongly_typed
 from ._lowered import lower
 from ._sharding import auto_axes_when_explicit
 from ._solvers import (
@@ -420,6 +421,7 @@ def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
     return low.to_fast(loop.initial_state()), low.to_loop_state, advance
 
 
+@strongly_typed
 @eqx.filter_jit
 @auto_axes_when_explicit
 def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._fields import finite_or_none
+from ._fields import finite_or_none, strongly_typed
 from ._metrics import run_metrics
 from ._scenario import Scenario, ScenarioError, build, require_int, scenario_to_toml
 from ._simulate import SimulationConfig, Status, simulate
@@ -341,6 +341,7 @@ def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int 
     return one
 
 
+@strongly_typed
 @eqx.filter_jit
 def _run_chunk(scenario, plan, key, traces, indices):
     # one compiled chunk per structure: later sweeps of the same structure reuse it

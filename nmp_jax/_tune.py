@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._fields import finite_or_none
+from ._fields import finite_or_none, strongly_typed
 from ._scenario import Scenario, ScenarioError, build, require_int
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
@@ -438,6 +438,7 @@ class Objective(eqx.Module):
         return self._aggregate(self._batch_losses(theta, jnp.arange(self.batch)))
 
 
+@strongly_typed
 @eqx.filter_jit
 def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
     """The objective at ``theta``, jit-compiled (shared by objectives of one structure)."""
@@ -555,7 +556,7 @@ def _runs_value_and_grad(objective: Objective, theta, mode: str, runs, aggregate
     return loss, unravel(weights @ jacs)
 
 
-_gradient = eqx.filter_jit(_value_and_grad)
+_gradient = strongly_typed(eqx.filter_jit(_value_and_grad))
 
 
 def gradient(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.signal
@@ -17,6 +18,7 @@ from helpers import (
     MALFORMED_TOML,
     UNSTABLE_COMP,
     adaptive_scenario,
+    compiled_programs,
     simulate_scenario,
 )
 
@@ -202,3 +204,20 @@ def test_toml_round_trip_explicit_matrices():
 def test_dict_round_trip_of_default():
     d = nj.scenario_to_dict(nj.Scenario())
     assert nj.scenario_to_dict(nj.scenario_from_dict(d)) == d
+
+
+def test_a_weakly_typed_value_runs_without_a_new_compile():
+    # eqx.tree_at with jnp.asarray(2.0) puts a weakly typed leaf in the scenario; the
+    # jitted entry points make it strongly typed first, so the compiled run is reused
+    sc = nj.scenario_from_dict({"simulation": {"t1": 0.3}})
+    nj.run(sc)
+    F = 2 * float(sc.network.F)
+    weak = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(F))
+    assert weak.network.F.weak_type
+    with compiled_programs() as compiled:
+        r_weak = nj.run(weak)
+    assert "jit(run)" not in compiled, compiled
+    r = nj.run(eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(F, float)))
+    assert float(r.metrics.sum_e2) != float(nj.run(sc).metrics.sum_e2)  # F is used
+    for name in ("y", "u", "norm_M"):
+        np.testing.assert_array_equal(getattr(r_weak, name), getattr(r, name), err_msg=name)
