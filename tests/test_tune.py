@@ -135,7 +135,8 @@ def _fgk(t1):
 
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     # 300 samples, all 300 steps in the inner scan: "auto" (18 blocks: 17 of 17 steps
-    # and a shorter last one of 11, the remainder path an integer count takes too) and treeverse with 7 checkpoints, against plain reverse mode; then XLA's
+    # and a shorter last one of 11, the remainder path an integer count takes too) and
+    # treeverse with 7 checkpoints, against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
     # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.1x; a constant
@@ -272,7 +273,7 @@ def test_cvar_tail_gradient_equals_jax_derivative_through_sort():
     whole = jax.jit(jax.grad(lambda th: obj(th)))(theta)["network.F"]
     for mode in ("forward", "reverse"):
         np.testing.assert_allclose(
-            gradient(obj, theta, mode=mode)[1]["network.F"], whole, rtol=1e-10
+            gradient(obj, theta, mode=mode)[1]["network.F"], whole, rtol=1e-10, err_msg=mode
         )
     # a tail of the whole batch (alpha = 1, the mean) differentiates every run
     every = dataclasses.replace(obj, alpha=1.0)
