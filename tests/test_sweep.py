@@ -236,6 +236,28 @@ def test_wilson_interval_matches_closed_form():
     assert wilson_interval(0, 0) is None
 
 
+def test_a_sweep_cut_short_resumes_from_its_finished_chunks(tmp_path, monkeypatch):
+    # what a kill leaves: the manifest and the first chunks, no runs.npz (the killed
+    # process itself: the slow test below). The rerun runs only the missing chunks.
+    # chunk_size=5, as in test_chunked_equals_one_chunk: the same compiled chunk
+    kw = dict(n=12, key=3, chunk_size=5, progress=False, out=tmp_path)
+    whole = sweep(short_scenario(), PERTS, **kw)
+    chunks = sorted((tmp_path / "chunks").glob("chunk_*.npz"))
+    assert len(chunks) == 3
+    for f in (tmp_path / "runs.npz", *chunks[1:]):
+        f.unlink()
+    real, calls = nj._sweep._run_chunk, []
+    monkeypatch.setattr(nj._sweep, "_run_chunk", lambda *a: calls.append(a[-1]) or real(*a))
+    resumed = sweep(short_scenario(), PERTS, **kw)
+    # chunks 2 and 3 (runs 5-9 and 10-11, the last padded to 5), not chunk 1
+    assert [np.asarray(i).tolist() for i in calls] == [[5, 6, 7, 8, 9], [10, 11, 11, 11, 11]]
+    assert_same_runs(resumed.runs, whole.runs)
+    with np.load(tmp_path / "runs.npz") as f:
+        assert_same_runs(dict(f), whole.runs)
+    assert json.dumps(resumed.summary) == json.dumps(whole.summary)
+
+
+@pytest.mark.slow
 def test_killed_sweep_resumes_to_identical_results(tmp_path):
     cfg = tmp_path / "scenario.toml"
     cfg.write_text(SHORT_TOML.replace("t1 = 2.0", "t1 = 20.0"))

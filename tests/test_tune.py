@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import compiled_programs
+from helpers import central_fd_richardson, compiled_programs
 
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation
@@ -40,17 +40,13 @@ def scenario(t1=10.0, **observer):
 
 
 def richardson_fd(f, theta, path, index, h):
-    """Central difference with one Richardson step (error O(h^4))."""
+    """``helpers.central_fd_richardson`` of ``f(theta)`` in one entry of ``theta[path]``."""
+    shape, flat = theta[path].shape, theta[path].reshape(-1)
 
-    def at(delta):
-        t = dict(theta)
-        flat = t[path].reshape(-1)
-        t[path] = flat.at[index].add(delta).reshape(t[path].shape)
-        return float(f(t))
+    def at(x):
+        return float(f({**theta, path: flat.at[index].set(x).reshape(shape)}))
 
-    d1 = (at(h) - at(-h)) / (2 * h)
-    d2 = (at(h / 2) - at(-h / 2)) / h
-    return (4 * d2 - d1) / 3
+    return float(central_fd_richardson(at, flat[index], h))
 
 
 # One objective structure for every test below: the compiled value, gradient and tuning
