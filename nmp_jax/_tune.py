@@ -284,6 +284,38 @@ def parameter_values(tunables: Sequence[Tunable], theta: dict[str, jax.Array]) -
 # -- the objective ----------------------------------------------------------------------
 
 
+#: :func:`auto_blocks` takes a divisor of the steps if it stores at most this much more
+AUTO_BLOCKS_SLACK = 1.1
+
+
+def auto_blocks(steps: int) -> int:
+    """The number of ``"blocks"`` checkpoints that ``checkpoints="auto"`` takes.
+
+    Memory is ``b + ceil(steps / b)`` carries for ``b`` blocks, least near
+    ``sqrt(steps)``. A count that does not divide the steps leaves a shorter last
+    block, which is a second copy of the step in the compiled program (measured: the
+    ``F, G, k`` reverse gradient of the example compiles in 11-15 s with a divisor, 21 s
+    without, at 3 s and 90 s). So this is the divisor of ``steps`` with the least
+    memory, if that memory is within :data:`AUTO_BLOCKS_SLACK` of ``ceil(sqrt(steps))``
+    blocks' (it is equal at 90 s and 900 s of the example), and ``ceil(sqrt(steps))``
+    otherwise.
+
+    Parameters
+    ----------
+    steps
+        The number of sample steps (at least 1).
+
+    Returns
+    -------
+    The number of blocks, between 1 and ``steps``.
+    """
+    b = math.ceil(math.sqrt(steps))
+    cost = lambda n: n + -(-steps // n)
+    divisors = [d for d in range(1, math.isqrt(steps) + 1) if steps % d == 0]
+    best = min((q for d in divisors for q in (d, steps // d)), key=lambda n: (cost(n), n))
+    return best if cost(best) <= AUTO_BLOCKS_SLACK * cost(b) else b
+
+
 class Objective(eqx.Module):
     """What is minimised: the loss of the scenario, or a robust loss over a batch.
 
@@ -315,8 +347,8 @@ class Objective(eqx.Module):
         Seed of the batch draws; training uses run indices ``0 .. batch - 1``.
     checkpoints
         Checkpoints of the reverse-mode pass: ``"auto"`` (default) takes
-        ``ceil(sqrt(steps))`` blocks, the least memory the ``"blocks"`` scheme can give
-        (``2 sqrt(steps)`` carries); an integer sets the number; ``None`` stores every
+        :func:`auto_blocks` blocks, about the least memory the ``"blocks"`` scheme can
+        give (``2 sqrt(steps)`` carries); an integer sets the number; ``None`` stores every
         step (fastest, memory linear in the horizon). Forward mode (:func:`gradient`,
         :func:`tune`) stores nothing and does not use them.
     checkpointing
@@ -399,7 +431,7 @@ class Objective(eqx.Module):
     def _config(self):
         sim = self.scenario.simulation
         K = sim.num_samples(self.scenario.sample_period)
-        ck = math.ceil(math.sqrt(K)) if self.checkpoints == "auto" else self.checkpoints
+        ck = auto_blocks(K) if self.checkpoints == "auto" else self.checkpoints
         return dataclasses.replace(
             sim, save_every=K, checkpoints=ck, checkpointing=self.checkpointing
         )

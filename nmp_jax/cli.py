@@ -501,7 +501,7 @@ def make_parser() -> argparse.ArgumentParser:
         "--checkpoints",
         type=_checkpoints_arg,
         default="auto",
-        help="reverse-mode checkpoints: auto (sqrt of the steps, as blocks), a number, "
+        help="reverse-mode checkpoints: auto (about sqrt of the steps, as blocks), a number, "
         "or none (store every step); forward mode does not use them",
     )
     t.add_argument(

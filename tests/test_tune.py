@@ -18,6 +18,7 @@ from nmp_jax._tune import (
     FORWARD_MAX_SCALARS,
     LossWeights,
     Objective,
+    auto_blocks,
     cvar,
     evaluate_heldout,
     gradient,
@@ -129,10 +130,27 @@ def _fgk(t1):
     return sc, tuple(tun), initial_theta(sc, tun)
 
 
+def test_auto_blocks_divide_the_steps_at_about_the_least_memory():
+    # b blocks keep b block starts plus one block's steps: b + ceil(K / b) carries, whose
+    # least over every b is found by brute force
+    mem = lambda K, b: b + -(-K // b)
+    for K in (1, 2, 7, 300, 1000, 2700, 9000, 9001, 27000, 90000):
+        b = auto_blocks(K)
+        least = min(mem(K, n) for n in range(1, K + 1))
+        assert 1 <= b <= K and mem(K, b) <= 1.1 * least, (K, b, least)
+    # the example's horizons (3, 90, 270, 900 s): no shorter last block, at the least
+    # memory or one carry more
+    for K in (300, 9000, 27000, 90000):
+        b = auto_blocks(K)
+        assert K % b == 0 and mem(K, b) <= min(mem(K, n) for n in range(1, K + 1)) + 1, (K, b)
+    # a prime count has no divisor near its root: ceil(sqrt(K)) blocks, a shorter last
+    assert auto_blocks(9001) == 95 and 9001 % 95 != 0
+
+
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
-    # 300 samples, all 300 steps in the inner scan: "auto" (18 blocks: 17 of 17 steps
-    # and a shorter last one of 11, the remainder path an integer count takes too) and
-    # treeverse with 7 checkpoints, against plain reverse mode; then XLA's
+    # 300 samples, all 300 steps in the inner scan: "auto" (15 blocks of 20 steps; a
+    # count with a shorter last block is tested in test_simulate) and treeverse with 7
+    # checkpoints, against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
     # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.1x; a constant
