@@ -153,7 +153,7 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     # checkpoints, against plain reverse mode; then XLA's
     # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
     # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
-    # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.1x; a constant
+    # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.2x; a constant
     # would give 1x)
     def compiled(t1, checkpoints, checkpointing="blocks"):
         sc, tun, theta = _fgk(t1)
