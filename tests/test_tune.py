@@ -134,15 +134,16 @@ def test_auto_blocks_divide_the_steps_at_about_the_least_memory():
     # b blocks keep b block starts plus one block's steps: b + ceil(K / b) carries, whose
     # least over every b is found by brute force
     mem = lambda K, b: b + -(-K // b)
-    for K in (1, 2, 7, 300, 1000, 2700, 9000, 9001, 27000, 90000):
+    counts = (1, 2, 7, 300, 1000, 2700, 9000, 9001, 27000, 90000)
+    least = {K: min(mem(K, n) for n in range(1, K + 1)) for K in counts}
+    for K in counts:
         b = auto_blocks(K)
-        least = min(mem(K, n) for n in range(1, K + 1))
-        assert 1 <= b <= K and mem(K, b) <= 1.1 * least, (K, b, least)
+        assert 1 <= b <= K and mem(K, b) <= 1.1 * least[K], (K, b, least[K])
     # the example's horizons (3, 90, 270, 900 s): no shorter last block, at the least
     # memory or one carry more
     for K in (300, 9000, 27000, 90000):
         b = auto_blocks(K)
-        assert K % b == 0 and mem(K, b) <= min(mem(K, n) for n in range(1, K + 1)) + 1, (K, b)
+        assert K % b == 0 and mem(K, b) <= least[K] + 1, (K, b)
     # a prime count has no divisor near its root: ceil(sqrt(K)) blocks, a shorter last
     assert auto_blocks(9001) == 95 and 9001 % 95 != 0
 
