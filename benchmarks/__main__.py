@@ -208,6 +208,10 @@ def main(argv: list[str] | None = None) -> int:
         _save(out, "flops", res["flops"])
 
     res["load_average_end"] = list(os.getloadavg())
+    # the sections measured (or merged), named in the table's title when not all of them
+    # (--quick skips some by design)
+    present = [x for x in SECTIONS if ("throughput_float64" if x == "throughput" else x) in res]
+    res["sections_run"] = present if len(present) < len(SECTIONS) and not args.quick else None
     res["targets"] = report.targets(res)
     res["total_wall_s"] = time.perf_counter() - t_start
     _save(out, "summary", {"targets": res["targets"], "quick": args.quick, "total_wall_s": res["total_wall_s"],

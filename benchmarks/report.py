@@ -255,7 +255,8 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             rss <= 2 and (temp is None or temp <= 2),
         )
     if not schemes:
-        add("gradient memory sublinear in horizon", "not measured (--quick: skipped)", None)
+        why = "--quick: skipped" if res.get("quick") else "not in this run's sections"
+        add("gradient memory sublinear in horizon", f"not measured ({why})", None)
     # issue #3: 10,000 paired runs of the 90 s example in under 2 minutes, memory flat in n
     big = [r for r in res.get("sweep_n", []) if r["paired_runs"] >= 10_000 and r["t1"] == 90]
     if big:
@@ -283,7 +284,10 @@ def markdown(res: dict[str, Any]) -> str:
     peak = cpu["peak_gflops"]
     v = m["versions"]
     L: list[str] = []
-    L.append(f"# nmp_jax benchmarks ({'--quick' if res['quick'] else 'full'} run)")
+    run = "--quick run" if res["quick"] else "full run"
+    if res.get("sections_run"):
+        run = f"full settings, sections {', '.join(res['sections_run'])} only"
+    L.append(f"# nmp_jax benchmarks ({run})")
     L.append("")
     L.append(
         f"CPU: {cpu['model']}, {cpu['cores']} cores ({cpu['logical_cpus']} logical), "
@@ -463,8 +467,10 @@ def markdown(res: dict[str, Any]) -> str:
         L.append(
             "Every batch agreed with the scan before timing (per-run ISE, rel. 1e-9 in f64; 2e-2 in f32, where two programs drift apart by roundoff over thousands of steps)."
         )
-    else:
+    elif t64 or t32:
         L.append("**Some batches disagreed with the scan** (see throughput_*.json).")
+    else:
+        L.append("Not measured in this run (`--only` without `throughput`).")
     L.append("")
     shd = res.get("throughput_sharded")
     if shd and shd.get("rows"):

@@ -123,3 +123,26 @@ def test_gradient_and_memory_sections_keep_separate_files(tmp_path):
     res = {"gradient": {"cost": {"rows": []}}}
     _merge_saved(res, tmp_path)
     assert res["gradient"] == {"cost": {"rows": []}} and res["memory"] == {"rows": mem}
+
+
+def test_a_partial_run_names_its_sections_and_claims_nothing_it_did_not_measure():
+    # `--only gradient`: the title names the section, the throughput paragraph says it
+    # was not measured (not that batches disagreed), and so does the memory target
+    from pathlib import Path
+
+    from benchmarks import suite
+    from benchmarks.machine import machine_info
+
+    res = {
+        "quick": False,
+        "settings": dataclasses.asdict(suite.Settings.make(False)),
+        "machine": machine_info(Path(__file__).resolve().parents[2]),
+        "gradient": {"cost": {"rows": []}},
+        "sections_run": ["gradient"],
+        "load_average_end": [0.0, 0.0, 0.0],
+    }
+    res["targets"] = report.targets(res)
+    table = report.markdown(res)
+    assert table.splitlines()[0] == "# nmp_jax benchmarks (full settings, sections gradient only)"
+    assert "disagreed" not in table and "Not measured in this run" in table
+    assert "not measured (not in this run's sections)" in table
