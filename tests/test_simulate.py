@@ -545,18 +545,20 @@ def test_block_checkpointing_with_recorded_samples_equals_the_plain_scan():
     """Blocks over both scans of ``simulate``: 30 recorded blocks (3 checkpointed blocks
     of 8, xs reshaped, and a remainder of 6) each holding its 10 steps (3 blocks of 3
     and a remainder of 1). The trajectory and a gradient through it equal the plain
-    scan's."""
+    scan's (both from one compiled program per scheme: the run is the gradient's
+    auxiliary output)."""
     loop = build_jit(paper_scenario())
     runs, grads = [], []
     for ck in (None, 4):
         cfg = nj.SimulationConfig(t1=3.0, save_every=10, checkpoints=ck)
-        runs.append(nj.simulate(loop, cfg))
 
         def loss(F, cfg=cfg):
             r = nj.simulate(eqx.tree_at(lambda lp: lp.network.F, loop, F), cfg)
-            return jnp.sum(r.y**2) + jnp.sum(r.E**2)
+            return jnp.sum(r.y**2) + jnp.sum(r.E**2), r
 
-        grads.append(float(jax.grad(loss)(loop.network.F)))
+        g, r = jax.jit(jax.grad(loss, has_aux=True))(loop.network.F)
+        runs.append(r)
+        grads.append(float(g))
     for name in nj.Result.ARRAYS:
         np.testing.assert_allclose(
             getattr(runs[1], name), getattr(runs[0], name), rtol=1e-12, atol=1e-14, err_msg=name
