@@ -532,11 +532,13 @@ def test_lowered_path_gradient_matches_flat_path_and_finite_differences():
         r = nj.simulate(nj.build(sc, checks=False), cfg)
         return r.metrics.sum_e2 + jnp.sum(r.M_final**2)
 
-    g_fast = jax.jit(jax.grad(lambda q: loss(q, "unrolled")))(jnp.asarray(q0))
+    # the differences' values from the same compiled program as g_fast (one compile
+    # fewer; its gradient output is unused there)
+    fast = jax.jit(jax.value_and_grad(lambda q: loss(q, "unrolled")))
+    g_fast = fast(jnp.asarray(q0))[1]
     g_flat = jax.jit(jax.grad(lambda q: loss(q, "diffrax")))(jnp.asarray(q0))
     np.testing.assert_allclose(np.asarray(g_fast), np.asarray(g_flat), rtol=1e-9)
-    f = jax.jit(lambda q: loss(q, "unrolled"))
-    fd = central_fd_richardson(lambda q: float(f(jnp.asarray(q))), q0, 1e-3 * q0)
+    fd = central_fd_richardson(lambda q: float(fast(jnp.asarray(q))[0]), q0, 1e-3 * q0)
     np.testing.assert_allclose(np.asarray(g_fast), fd, rtol=1e-5)
     assert np.all(np.abs(fd) > 0)
 
