@@ -208,10 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         _save(out, "flops", res["flops"])
 
     res["load_average_end"] = list(os.getloadavg())
-    # the sections measured (or merged), named in the table's title when not all of them
-    # (--quick skips some by design)
-    present = [x for x in SECTIONS if ("throughput_float64" if x == "throughput" else x) in res]
-    res["sections_run"] = present if len(present) < len(SECTIONS) and not args.quick else None
+    res["sections_run"] = _partial_sections(res)
     res["targets"] = report.targets(res)
     res["total_wall_s"] = time.perf_counter() - t_start
     _save(out, "summary", {"targets": res["targets"], "quick": args.quick, "total_wall_s": res["total_wall_s"],
@@ -236,6 +233,13 @@ _SAVED = (
     "agreement", "latency", "flops", "throughput_float64", "throughput_float32", "gradient",
     "memory", "sweep", "sweep_n", "pool", "profile", "throughput_sharded",
 )  # fmt: skip
+
+
+def _partial_sections(res: dict[str, Any]) -> list[str] | None:
+    """The sections ``res`` holds (measured or merged), for the table's title, when not
+    all of them; None for every section, and for --quick (which skips some by design)."""
+    present = [x for x in SECTIONS if ("throughput_float64" if x == "throughput" else x) in res]
+    return present if len(present) < len(SECTIONS) and not res["quick"] else None
 
 
 def _merge_saved(res: dict[str, Any], out: Path) -> None:

@@ -131,6 +131,7 @@ def test_a_partial_run_names_its_sections_and_claims_nothing_it_did_not_measure(
     from pathlib import Path
 
     from benchmarks import suite
+    from benchmarks.__main__ import _partial_sections
     from benchmarks.machine import machine_info
 
     res = {
@@ -138,11 +139,16 @@ def test_a_partial_run_names_its_sections_and_claims_nothing_it_did_not_measure(
         "settings": dataclasses.asdict(suite.Settings.make(False)),
         "machine": machine_info(Path(__file__).resolve().parents[2]),
         "gradient": {"cost": {"rows": []}},
-        "sections_run": ["gradient"],
         "load_average_end": [0.0, 0.0, 0.0],
     }
+    res["sections_run"] = _partial_sections(res)
     res["targets"] = report.targets(res)
     table = report.markdown(res)
     assert table.splitlines()[0] == "# nmp_jax benchmarks (full settings, sections gradient only)"
     assert "disagreed" not in table and "Not measured in this run" in table
     assert "not measured (not in this run's sections)" in table
+    # every section, or --quick: no list (the title says full or --quick run)
+    keys = "agreement latency flops throughput_float64 gradient memory sweep pool profile"
+    every = dict.fromkeys(keys.split(), {})
+    assert _partial_sections({"quick": False, **every}) is None
+    assert _partial_sections({**res, "quick": True}) is None
