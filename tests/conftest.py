@@ -5,10 +5,10 @@ import sys
 #: XLA:CPU's older (elemental) kernel emitters instead of its fusion emitters: they
 #: compile this library's programs faster (the suite, almost all compiles: 15 min 7 s
 #: against 20-21.5 min on this 2-core machine), run them a little slower (the tests
-#: hardly run), and give the same numbers to an ulp or so. The processes the sharded and
-#: multi-process sweep tests start set their own XLA_FLAGS, so they compile with XLA's
-#: defaults and check those against this process's results. NMP_JAX_TEST_XLA_DEFAULTS=1
-#: keeps XLA's defaults everywhere. The benchmarks never set it.
+#: hardly run), and give the same numbers to an ulp or so. The process that
+#: test_sweep.py's sharded test starts compiles with XLA's defaults, which checks this
+#: flag's numbers against them at 1e-12. NMP_JAX_TEST_XLA_DEFAULTS=1 keeps XLA's
+#: defaults everywhere. The benchmarks never set it.
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 

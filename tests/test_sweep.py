@@ -117,6 +117,8 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
         "    assert c.sharding.spec == P('b'), c.sharding\n"
         "np.save(sys.argv[2], np.asarray(c))\n"
     )
+    # XLA's defaults, without the suite's compile flag (conftest): so this also checks
+    # the flag's numbers against XLA's defaults, at 1e-12
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     out, explicit = tmp_path / "sharded.npz", tmp_path / "explicit.npy"
     subprocess.run(
@@ -152,7 +154,10 @@ def test_multi_process_sweep_equals_single_process(tmp_path, reference_sweep):
     with socket.socket() as sock:
         sock.bind(("localhost", 0))
         port = str(sock.getsockname()[1])
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    # one device per process: this process's XLA_FLAGS (the suite's compile flag,
+    # conftest) without a host device count
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
+    env = dict(os.environ, XLA_FLAGS=" ".join(flags))
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", MULTI_PROCESS, port, str(pid), str(tmp_path), SHORT_TOML],
