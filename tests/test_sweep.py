@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import assert_same_runs
+from helpers import assert_same_runs, assert_same_summary
 
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation, _draw, draw_varies, summarize, sweep, wilson_interval
@@ -284,20 +284,27 @@ def test_killed_sweep_resumes_to_identical_results(tmp_path):
     assert 2 <= done_before < 10, f"the kill should land mid-sweep ({done_before} of 10 chunks)"
     assert not (broken / "runs.npz").exists()
     subprocess.run(cmd + ["--out", str(broken)], check=True, timeout=600, capture_output=True)
-    # the unbroken sweep, in this process, with the CLI's settings (default seed and
-    # perturbations, traces as the CLI picks them)
+    # the unbroken sweep, by the same command (the same devices, so the same batches and
+    # the same compiled program): bitwise the resumed one
+    whole_dir = tmp_path / "whole"
+    subprocess.run(cmd + ["--out", str(whole_dir)], check=True, timeout=600, capture_output=True)
+    with np.load(broken / "runs.npz") as b, np.load(whole_dir / "runs.npz") as w:
+        resumed, whole = dict(b), dict(w)
+    assert_same_runs(whole, resumed)
+    summary = json.loads((broken / "summary.json").read_text())
+    assert_same_summary(summary, json.loads((whole_dir / "summary.json").read_text()))
+    # and the library's sweep in this process, with the CLI's settings (default seed and
+    # perturbations, traces as the CLI picks them); the command shards each chunk over one
+    # device per core, which moves the last bits
     from nmp_jax.cli import _default_traces
 
     sc = nj.load_scenario(cfg)
-    whole = sweep(
+    lib = sweep(
         sc, nj.default_perturbations(sc), 40, 0, chunk_size=4, progress=False,
         traces=_default_traces(sc.simulation.num_samples(sc.sample_period)),
     )  # fmt: skip
-    with np.load(broken / "runs.npz") as b:
-        assert_same_runs(whole.runs, dict(b))
-    assert json.loads((broken / "summary.json").read_text()) == json.loads(
-        json.dumps(whole.summary)
-    )
+    assert_same_runs(lib.runs, resumed, rtol=1e-12)
+    assert_same_summary(summary, json.loads(json.dumps(lib.summary)), rtol=1e-12)
 
 
 def test_bad_sweep_inputs_name_the_key(tmp_path):
