@@ -508,7 +508,7 @@ def assert_same_summary(a, b, rtol: float = 0.0, where: str = "summary") -> None
     """Equal sweep summaries (nested JSON values): the same keys, lengths, strings and
     integers; floats within ``rtol`` (bitwise by default), as in `assert_same_runs`."""
     if isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        assert isinstance(b, dict) and a.keys() == b.keys(), (where, a.keys() ^ b.keys())
         for k in a:
             assert_same_summary(a[k], b[k], rtol, f"{where}[{k!r}]")
     elif isinstance(a, list):
@@ -516,6 +516,7 @@ def assert_same_summary(a, b, rtol: float = 0.0, where: str = "summary") -> None
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
             assert_same_summary(x, y, rtol, f"{where}[{i}]")
     elif isinstance(a, float) and rtol:
+        assert isinstance(b, float), (where, a, b)
         np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-14, err_msg=where)
     else:
         assert type(a) is type(b) and a == b, (where, a, b)
