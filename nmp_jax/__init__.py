@@ -5,9 +5,11 @@ from ._analysis import adaptation_frequency_response as adaptation_frequency_res
 from ._batch import chunked_vmap as chunked_vmap
 from ._buffer import RingBuffer as RingBuffer
 from ._closed_loop import ClosedLoop as ClosedLoop
+from ._closed_loop import Design as Design
 from ._closed_loop import LoopState as LoopState
 from ._closed_loop import Signals as Signals
 from ._closed_loop import assemble as assemble
+from ._closed_loop import design as design
 from ._command import Command as Command
 from ._compensator import Compensator as Compensator
 from ._compensator import augmented_error_matrix as augmented_error_matrix
@@ -38,6 +40,7 @@ from ._observer import ErrorObserver as ErrorObserver
 from ._plant import AbstractPlant as AbstractPlant
 from ._plant import CDC2002Plant as CDC2002Plant
 from ._plant import LinearNormalFormPlant as LinearNormalFormPlant
+from ._scenario import DESIGN_SECTIONS as DESIGN_SECTIONS
 from ._scenario import CompensatorConfig as CompensatorConfig
 from ._scenario import DisturbanceConfig as DisturbanceConfig
 from ._scenario import FaultConfig as FaultConfig
@@ -46,6 +49,7 @@ from ._scenario import ObserverConfig as ObserverConfig
 from ._scenario import Scenario as Scenario
 from ._scenario import ScenarioError as ScenarioError
 from ._scenario import build as build
+from ._scenario import design_of as design_of
 from ._scenario import load_scenario as load_scenario
 from ._scenario import loads_scenario as loads_scenario
 from ._scenario import run as run

@@ -79,6 +79,50 @@ class LinearPart(NamedTuple):
     compensator_dot: Array
 
 
+class Design(eqx.Module):
+    """What :func:`design` computes: the reference model (4), the error observer (21) of
+    the error dynamics (19) (or of (26), with the compensator), ``Q`` and ``P`` of (22),
+    and the compensator.
+
+    It depends on the design model, the controller, the observer settings, ``Q`` and the
+    compensator only, so one design serves any plant, command, network, disturbance and
+    horizon: :func:`assemble` takes it as ``design``, and the sweeps and the tuning
+    objective compute it once, outside their batched programs, when no perturbed or
+    tuned setting feeds it.
+    """
+
+    reference: ReferenceModel
+    observer: ErrorObserver
+    compensator: Compensator | None
+    Q: Array
+    P: Array
+
+    def checks(self) -> list[tuple[Array, str]]:
+        """``(ok, message)`` for each design condition the method needs.
+
+        One place for these conditions: :func:`design` applies them with
+        ``eqx.error_if`` and the scenario loader evaluates them eagerly.
+        """
+        checks = [
+            (
+                is_hurwitz(self.reference.Abar),
+                "controller: Abar of (4) is not Hurwitz; the controller does not "
+                "stabilise the design model",
+            ),
+            (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
+        ]
+        if self.compensator is not None:
+            # before the observer check: the observer is designed from L
+            checks.append((is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz"))
+        checks.append(
+            (
+                is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
+                "observer: A - K C is not Hurwitz; the observer gain K is not stabilising",
+            )
+        )
+        return checks
+
+
 class ClosedLoop(eqx.Module):
     """The adaptive output-feedback loop of Fig. 1, assembled from its parts.
 
@@ -250,30 +294,81 @@ class ClosedLoop(eqx.Module):
         delta2 = self.model.delta2(plant.internal(z0, xi)[:q], z1, xi[0])
         return delta1, delta2
 
-    def design_checks(self) -> list[tuple[Array, str]]:
-        """``(ok, message)`` for each design condition the method needs.
+    @property
+    def design(self) -> Design:
+        """The loop's :class:`Design` (its design checks: ``loop.design.checks()``)."""
+        return Design(self.reference, self.observer, self.compensator, self.Q, self.P)
 
-        One place for these conditions: :func:`assemble` applies them with
-        ``eqx.error_if`` and the scenario loader evaluates them eagerly.
-        """
-        checks = [
-            (
-                is_hurwitz(self.reference.Abar),
-                "controller: Abar of (4) is not Hurwitz; the controller does not "
-                "stabilise the design model",
-            ),
-            (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
-        ]
-        if self.compensator is not None:
-            # before the observer check: the observer is designed from L
-            checks.append((is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz"))
-        checks.append(
-            (
-                is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
-                "observer: A - K C is not Hurwitz; the observer gain K is not stabilising",
-            )
+
+@auto_axes_when_explicit
+def design(
+    *,
+    model: DesignModel,
+    controller: LinearController,
+    observer_variant: ObserverVariant = "printed",
+    observer_speed: Array | float = 3.0,
+    observer_K: Array | None = None,
+    Q: Array | None = None,
+    compensator: Compensator | None = None,
+    checks: bool = True,
+) -> Design:
+    """The design-time steps: reference model (4), observer (21), ``P`` of (22), (26).
+
+    Traceable (runs under ``jit``/``vmap``/``grad``): every design step is JAX.
+
+    Parameters
+    ----------
+    model
+        The design model (2).
+    controller
+        The linear controller (3).
+    observer_variant
+        ``"printed"`` (21) or ``"known_input"``.
+    observer_speed
+        Observer poles are ``speed x`` the poles of the error dynamics.
+    observer_K
+        Explicit observer gain; overrides ``observer_speed``.
+    Q
+        The Lyapunov equation's right-hand side for ``P``; identity by default.
+    compensator
+        The Section 4 compensator, or ``None``.
+    checks
+        Attach :meth:`Design.checks` to ``P`` as ``eqx.error_if`` runtime checks.
+    """
+    ref = reference_model(model, controller)
+    A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
+    if compensator is not None:
+        A = augmented_error_matrix(ref.Abar, ref.bbar, ref.Cbar, compensator)
+        nd = compensator.order
+        C = jnp.block(
+            [
+                [ref.Cbar, jnp.zeros((ref.Cbar.shape[0], nd))],
+                [jnp.zeros((nd, ref.Abar.shape[0])), jnp.eye(nd)],
+            ]
         )
-        return checks
+        bbar = jnp.concatenate([ref.bbar, jnp.zeros(nd)])
+    ne = A.shape[0]
+    if observer_K is None:
+        K = observer_gain_scaled_poles(A, C, observer_speed)
+    else:
+        K = jnp.asarray(observer_K, A.dtype)
+        if K.shape != (ne, C.shape[0]):
+            raise ValueError(f"observer `K` must have shape {(ne, C.shape[0])}, got {K.shape}.")
+    Q = jnp.eye(ne, dtype=A.dtype) if Q is None else jnp.asarray(Q, A.dtype)
+    if Q.shape != (ne, ne):
+        raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
+    observer = ErrorObserver(A=A, C=C, K=K, bbar=bbar, variant=observer_variant)
+    d = Design(ref, observer, compensator, Q, solve_lyapunov(A, Q))
+    if not checks:
+        return d
+    # runtime value checks (they also fire under jit), on P: the adaptive laws need it
+    P = d.P
+    for ok, message in d.checks():
+        P = eqx.error_if(P, jnp.logical_not(ok), message)
+    return eqx.tree_at(lambda d: d.P, d, P)
+
+
+_design = design  # for `assemble`, whose argument of that name shadows the function
 
 
 @auto_axes_when_explicit
@@ -298,8 +393,9 @@ def assemble(
     plant_x0: Array | None = None,
     disturbance: Disturbance | None = None,
     checks: bool = True,
+    design: Design | None = None,
 ) -> ClosedLoop:
-    """Assemble the loop: reference model (4), observer (21), ``P`` of (22), and (26).
+    """Assemble the loop of Fig. 1 from its parts and its :func:`design`.
 
     Traceable (runs under ``jit``/``vmap``/``grad``): every design step is JAX.
 
@@ -325,22 +421,16 @@ def assemble(
         ``n1`` of (15), at least the plant's order.
     network_enabled
         ``False`` gives the nominal (linear) loop, ``u_NN = 0``.
-    observer_variant
-        ``"printed"`` (21) or ``"known_input"``.
-    observer_speed
-        Observer poles are ``speed x`` the poles of the error dynamics.
-    observer_K
-        Explicit observer gain; overrides ``observer_speed``.
-    Q
-        The Lyapunov equation's right-hand side for ``P``; identity by default.
-    compensator
-        The Section 4 compensator, or ``None``.
+    observer_variant, observer_speed, observer_K, Q, compensator, checks
+        The arguments of :func:`design`, which ``assemble`` calls unless ``design`` is
+        given.
     plant_x0
         Initial plant state; zero by default.
     disturbance
         Measurement noise, input disturbance, saturation, plant fault; none by default.
-    checks
-        Attach :meth:`ClosedLoop.design_checks` as ``eqx.error_if`` runtime checks.
+    design
+        A :func:`design` of ``model`` and ``controller`` made earlier (with its own
+        ``checks``); then the design arguments above are not used.
     """
     if plant.relative_degree != model.relative_degree:
         raise ValueError(
@@ -363,28 +453,22 @@ def assemble(
             plant
         ):
             raise ValueError("`disturbance.fault_plant` must have the same structure as `plant`.")
-    ref = reference_model(model, controller)
-    A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
-    if compensator is not None:
-        A = augmented_error_matrix(ref.Abar, ref.bbar, ref.Cbar, compensator)
-        nd = compensator.order
-        C = jnp.block(
-            [
-                [ref.Cbar, jnp.zeros((ref.Cbar.shape[0], nd))],
-                [jnp.zeros((nd, ref.Abar.shape[0])), jnp.eye(nd)],
-            ]
+    if design is None:
+        design = _design(
+            model=model,
+            controller=controller,
+            observer_variant=observer_variant,
+            observer_speed=observer_speed,
+            observer_K=observer_K,
+            Q=Q,
+            compensator=compensator,
+            checks=checks,
         )
-        bbar = jnp.concatenate([ref.bbar, jnp.zeros(nd)])
-    ne = A.shape[0]
-    if observer_K is None:
-        K = observer_gain_scaled_poles(A, C, observer_speed)
-    else:
-        K = jnp.asarray(observer_K, A.dtype)
-        if K.shape != (ne, C.shape[0]):
-            raise ValueError(f"observer `K` must have shape {(ne, C.shape[0])}, got {K.shape}.")
-    Q = jnp.eye(ne, dtype=A.dtype) if Q is None else jnp.asarray(Q, A.dtype)
-    if Q.shape != (ne, ne):
-        raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
+    elif design.reference.Abar.shape[0] != model.order + controller.order:
+        raise ValueError(
+            f"`design` is of a loop with {design.reference.Abar.shape[0]} linear states, "
+            f"but `model` and `controller` have {model.order + controller.order}."
+        )
     n_eta = eta_length(window, model.relative_degree)
     M0, N0 = jnp.asarray(M0), jnp.asarray(N0)
     if N0.shape != (n_eta, network.hidden):
@@ -394,17 +478,17 @@ def assemble(
     x0 = jnp.zeros(plant.order) if plant_x0 is None else jnp.asarray(plant_x0, dtype=float)
     if x0.shape != (plant.order,):
         raise ValueError(f"`plant_x0` must have shape {(plant.order,)}, got {x0.shape}.")
-    loop = ClosedLoop(
+    return ClosedLoop(
         plant=plant,
         model=model,
         controller=controller,
-        reference=ref,
+        reference=design.reference,
         command=command,
-        observer=ErrorObserver(A=A, C=C, K=K, bbar=bbar, variant=observer_variant),
+        observer=design.observer,
         network=network,
-        compensator=compensator,
-        Q=Q,
-        P=solve_lyapunov(A, Q),
+        compensator=design.compensator,
+        Q=design.Q,
+        P=design.P,
         plant_x0=x0,
         M0=M0,
         N0=N0,
@@ -414,10 +498,3 @@ def assemble(
         window=int(window),
         network_enabled=bool(network_enabled),
     )
-    if not checks:
-        return loop
-    # runtime value checks (they also fire under jit); see ClosedLoop.design_checks
-    P = loop.P
-    for ok, message in loop.design_checks():
-        P = eqx.error_if(P, jnp.logical_not(ok), message)
-    return eqx.tree_at(lambda lp: lp.P, loop, P)

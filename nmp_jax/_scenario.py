@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._buffer import buffer_length
-from ._closed_loop import ClosedLoop, assemble
+from ._closed_loop import ClosedLoop, Design, assemble, design
 from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
@@ -188,8 +188,19 @@ class Scenario(eqx.Module):
         return D
 
 
-def _compensator(scenario: Scenario) -> Compensator | None:
-    cfg = scenario.compensator
+#: the sections of a scenario that its design reads (:func:`design_of`): a setting
+#: elsewhere (the plant, the command, the network, the horizon) never changes it
+DESIGN_SECTIONS = ("model", "controller", "observer", "Q", "compensator")
+
+
+def touches_design(path: str) -> bool:
+    """Whether the setting ``path`` (``"plant.z1_z1"``, ``"Q"``) feeds the design."""
+    return path.split(".", 1)[0] in DESIGN_SECTIONS
+
+
+def _compensator(
+    model: DesignModel, controller: LinearController, cfg: CompensatorConfig
+) -> Compensator | None:
     if not cfg.enabled:
         return None
     explicit = [cfg.A, cfg.B, cfg.c, cfg.d]
@@ -200,11 +211,49 @@ def _compensator(scenario: Scenario) -> Compensator | None:
             c_dc=jnp.asarray(cfg.c, float),
             d_dc=jnp.asarray(cfg.d, float),
         )
-    ref = reference_model(scenario.model, scenario.controller)
+    ref = reference_model(model, controller)
     n = ref.Abar.shape[0]
     lqr_Q = jnp.eye(n) if cfg.lqr_Q is None else jnp.asarray(cfg.lqr_Q, float)
     return design_compensator(
         ref.Abar, ref.bbar, ref.Cbar, lqr_Q=lqr_Q, lqr_R=cfg.lqr_R, ltr_q=cfg.ltr_q
+    )
+
+
+@eqx.filter_jit
+def _design_program(model, controller, observer, Q, compensator, checks):
+    # its own compiled program, keyed by the design sections alone: one compile serves
+    # every plant, command, network and horizon of a design (run, sweeps, objectives)
+    return design(
+        model=model,
+        controller=controller,
+        observer_variant=observer.variant,
+        observer_speed=observer.speed,
+        observer_K=observer.K,
+        Q=Q,
+        compensator=_compensator(model, controller, compensator),
+        checks=checks,
+    )
+
+
+def design_of(scenario: Scenario, *, checks: bool = True) -> Design:
+    """The :func:`~nmp_jax.design` of ``scenario``: its compensator (LQR and LTR), the
+    observer gain, ``P``. Traceable; jit-compiled once per design structure, from the
+    :data:`DESIGN_SECTIONS` alone.
+
+    Parameters
+    ----------
+    scenario
+        The scenario.
+    checks
+        Attach the design checks (``eqx.error_if``), as :func:`build` does.
+    """
+    return _design_program(
+        scenario.model,
+        scenario.controller,
+        scenario.observer,
+        scenario.Q,
+        scenario.compensator,
+        checks,
     )
 
 
@@ -226,7 +275,11 @@ def _disturbance(scenario: Scenario) -> Disturbance:
 
 
 def build(
-    scenario: Scenario, *, network_enabled: bool | None = None, checks: bool = True
+    scenario: Scenario,
+    *,
+    network_enabled: bool | None = None,
+    checks: bool = True,
+    design: Design | None = None,
 ) -> ClosedLoop:
     """Design and assemble the loop that ``scenario`` describes. Traceable.
 
@@ -239,7 +292,12 @@ def build(
     checks
         Attach the design checks (``eqx.error_if``); :func:`validate` turns them off
         to evaluate them itself with messages naming the keys.
+    design
+        ``design_of(s)`` of a scenario ``s`` whose :data:`DESIGN_SECTIONS` equal
+        ``scenario``'s (default: ``design_of(scenario, checks=checks)``).
     """
+    if design is None:
+        design = design_of(scenario, checks=checks)
     net = scenario.network
     D = scenario.delay_steps
     r = scenario.model.relative_degree
@@ -266,22 +324,25 @@ def build(
         delay_steps=D,
         window=net.window,
         network_enabled=net.enabled if network_enabled is None else network_enabled,
-        observer_variant=scenario.observer.variant,
-        observer_speed=scenario.observer.speed,
-        observer_K=scenario.observer.K,
-        Q=scenario.Q,
-        compensator=_compensator(scenario),
         plant_x0=scenario.plant_x0,
         disturbance=_disturbance(scenario),
-        checks=checks,
+        design=design,
     )
 
 
 @strongly_typed
-@eqx.filter_jit
 def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
-    """``simulate(build(scenario), scenario.simulation)``, as one jit-compiled function."""
-    return simulate(build(scenario, network_enabled=network_enabled), scenario.simulation)
+    """``simulate(build(scenario), scenario.simulation)``, jit-compiled as two programs:
+    the design (:func:`design_of`, compiled once per design structure, whatever the
+    horizon, plant or command) and the simulation. Under ``jit``, ``vmap`` or ``grad``
+    both are traced into the caller's program, the design on the gradient path."""
+    return _run(scenario, design_of(scenario), network_enabled)
+
+
+@eqx.filter_jit
+def _run(scenario: Scenario, design: Design, network_enabled: bool | None) -> Result:
+    loop = build(scenario, network_enabled=network_enabled, design=design)
+    return simulate(loop, scenario.simulation)
 
 
 # --------------------------------------------------------------------------------------
@@ -764,7 +825,7 @@ def _design_verdicts_jit(scenario: Scenario) -> tuple[list[tuple[Array, str]], d
     # loading (or fuzzing) many scenarios of one structure repeats it
     loop = build(scenario, checks=False)
     finite = {name: jnp.all(jnp.isfinite(getattr(loop, name))) for name in ("P", "M0", "N0")}
-    return loop.design_checks(), finite
+    return loop.design.checks(), finite
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -25,9 +25,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._closed_loop import Design
 from ._fields import finite_or_none, strongly_typed
 from ._metrics import run_metrics
-from ._scenario import Scenario, ScenarioError, build, require_int, scenario_to_toml
+from ._scenario import (
+    Scenario,
+    ScenarioError,
+    build,
+    design_of,
+    require_int,
+    scenario_to_toml,
+    touches_design,
+)
 from ._simulate import SimulationConfig, Status, simulate
 
 PerturbationKind = Literal["uniform", "normal", "grid", "structural"]
@@ -316,14 +325,30 @@ def _trace_config(
     return dataclasses.replace(config, save_every=K // traces)
 
 
-def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int | None):
+def _designs(scenario: Scenario, plan: SweepPlan) -> tuple[Design, Design] | None:
+    """The NN and nominal loops' designs, computed once, outside the chunks' programs
+    (one compile per design structure), unless a perturbed setting feeds the design:
+    then each run designs its own loop, inside them."""
+    if any(touches_design(path) for path, _ in (*plan.draws, *plan.grids)):
+        return None
+    return design_of(scenario, checks=False), design_of(nominal_scenario(scenario), checks=False)
+
+
+def _paired_fn(
+    scenario: Scenario,
+    plan: SweepPlan,
+    key: jax.Array,
+    traces: int | None,
+    designs: tuple[Design, Design] | None,
+):
     """index -> (NN metrics, nominal metrics, params[, traces]), for one variant."""
     config = _trace_config(scenario.simulation, scenario.sample_period, traces)
+    d_nn, d_nom = (None, None) if designs is None else designs
 
     def one(index):
         sc, params = perturbed(scenario, plan, index, key)
-        r_nn = simulate(build(sc, checks=False), config)
-        r_nom = simulate(build(nominal_scenario(sc), checks=False), config)
+        r_nn = simulate(build(sc, checks=False, design=d_nn), config)
+        r_nom = simulate(build(nominal_scenario(sc), checks=False, design=d_nom), config)
         out = {
             "params": params,
             **{f"nn_{k}": v for k, v in run_metrics(r_nn).items()},
@@ -343,9 +368,9 @@ def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int 
 
 @strongly_typed
 @eqx.filter_jit
-def _run_chunk(scenario, plan, key, traces, indices):
+def _run_chunk(scenario, plan, key, traces, designs, indices):
     # one compiled chunk per structure: later sweeps of the same structure reuse it
-    return jax.vmap(_paired_fn(scenario, plan, key, traces))(indices)
+    return jax.vmap(_paired_fn(scenario, plan, key, traces, designs))(indices)
 
 
 # -- execution --------------------------------------------------------------------------
@@ -491,6 +516,7 @@ def sweep(
         sc = scenario
         for path, value in variant:
             sc = _replace_static(sc, path, value)
+        designs = _designs(sc, plan)
         for start in range(0, R, chunk_size):
             stop = min(R, start + chunk_size)
             path = None if chunk_dir is None else chunk_dir / f"chunk_{chunk_id:06d}.npz"
@@ -506,7 +532,7 @@ def sweep(
             idx = idx.astype(jnp.asarray(0).dtype)
             # the computation follows the sharding of its input across the devices
             idx = jax.make_array_from_callback(idx.shape, sharding, lambda i, idx=idx: idx[i])
-            res = _gather(_run_chunk(sc, plan, base_key, traces, idx))
+            res = _gather(_run_chunk(sc, plan, base_key, traces, designs, idx))
             res = {k: v[: stop - start] for k, v in res.items()}
             res["index"] = first_index + np.arange(start, stop)
             res["variant"] = np.full(stop - start, vi)

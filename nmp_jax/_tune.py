@@ -27,8 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._closed_loop import Design
 from ._fields import finite_or_none, strongly_typed
-from ._scenario import Scenario, ScenarioError, build, require_int
+from ._scenario import Scenario, ScenarioError, build, design_of, require_int, touches_design
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
 
@@ -353,6 +354,12 @@ class Objective(eqx.Module):
         :func:`tune`) stores nothing and does not use them.
     checkpointing
         ``"blocks"`` or ``"treeverse"``: see :class:`SimulationConfig`.
+    design
+        The scenario's design (:func:`nmp_jax.design_of`, ``checks=False``), if already
+        made. ``None`` (default): :func:`value`, :func:`gradient` and :func:`tune` make
+        it once, outside their compiled programs, when no tuned or perturbed setting
+        feeds it, and inside them (on the gradient path) otherwise. Giving it when one
+        does is an error: its derivative would be a silent zero.
     """
 
     scenario: Scenario
@@ -365,6 +372,7 @@ class Objective(eqx.Module):
     key: int = eqx.field(default=0, static=True)
     checkpoints: int | Literal["auto"] | None = eqx.field(default="auto", static=True)
     checkpointing: Literal["blocks", "treeverse"] = eqx.field(default="blocks", static=True)
+    design: Design | None = None
 
     def __check_init__(self):
         require_int("batch", self.batch, 0)
@@ -389,6 +397,20 @@ class Objective(eqx.Module):
             raise ScenarioError(
                 "checkpointing", f"must be one of {CHECKPOINTING}, got {self.checkpointing!r}"
             )
+        fed = self._feeds_design()
+        if self.design is not None and fed is not None:
+            raise ScenarioError(
+                "design",
+                f"is given, but {fed!r} feeds the design, whose derivative would then be "
+                "a silent zero; leave `design` as None",
+            )
+
+    def _feeds_design(self) -> str | None:
+        """A tuned or perturbed setting that the design reads, or ``None``."""
+        paths = [t.path for t in self.tunables]
+        if self.batch:
+            paths += [path for path, _ in make_plan(self.scenario, self.perturbations, 1).draws]
+        return next((p for p in paths if touches_design(p)), None)
 
     def _check_draws(self):
         # a tuned setting that every run draws afresh has a zero gradient; grids and
@@ -437,7 +459,7 @@ class Objective(eqx.Module):
         )
 
     def run_loss(self, scenario: Scenario) -> jax.Array:
-        r = simulate(build(scenario, checks=False), self._config())
+        r = simulate(build(scenario, checks=False, design=self.design), self._config())
         return weighted_loss(
             loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights
         )
@@ -470,11 +492,24 @@ class Objective(eqx.Module):
         return self._aggregate(self._batch_losses(theta, jnp.arange(self.batch)))
 
 
-@strongly_typed
-@eqx.filter_jit
 def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
     """The objective at ``theta``, jit-compiled (shared by objectives of one structure)."""
+    return _value(_designed(objective), theta)
+
+
+@strongly_typed
+@eqx.filter_jit
+def _value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
     return objective(theta)
+
+
+def _designed(objective: Objective) -> Objective:
+    """``objective`` with its design made now, by its own compiled program (one compile
+    per design structure), if no tuned or perturbed setting feeds it: the programs of
+    the loss and its gradient then take it as an input instead of compiling it in."""
+    if objective.design is not None or objective._feeds_design() is not None:
+        return objective
+    return dataclasses.replace(objective, design=design_of(objective.scenario, checks=False))
 
 
 #: how :func:`gradient` and :func:`tune` differentiate
@@ -623,7 +658,7 @@ def gradient(
     """
     _check_theta(objective, theta)
     mode = resolve_mode(objective, mode)
-    return _gradient(_for_mode(objective, mode), theta, mode)
+    return _gradient(_for_mode(_designed(objective), mode), theta, mode)
 
 
 def _check_theta(objective: Objective, theta: Any) -> None:
@@ -810,7 +845,7 @@ def tune(
                     "out", f"{state_file} was written by another optimiser; start afresh"
                 )
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
-    grad_objective = _for_mode(objective, mode)
+    grad_objective = _for_mode(_designed(objective), mode)
 
     def step(theta, opt_state):
         return _tune_step(grad_objective, optimizer, theta, opt_state, mode)

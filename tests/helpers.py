@@ -537,3 +537,31 @@ def compiled_programs() -> Iterator[list[str]]:
         yield names
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+#: what the design's steps run: linear solves (Lyapunov, Sylvester, Newton-Kleinman's
+#: Riccati), QR (the observer gain), symmetric eigenvalues (the design checks)
+DESIGN_PRIMITIVES = {"lu", "triangular_solve", "qr", "eigh"}
+
+
+def program_primitives(fn: Callable, *args) -> dict[str, set[str]]:
+    """The programs that ``fn(*args)`` calls at its top level, by name (``jit`` of
+    ``f``: ``"f"``), each with the primitives it runs, loops and branches included."""
+
+    def walk(jaxpr, out: set[str]) -> set[str]:
+        for eqn in jaxpr.eqns:
+            out.add(eqn.primitive.name)
+            for p in eqn.params.values():
+                for sub in p if isinstance(p, tuple | list) else (p,):
+                    if hasattr(sub, "eqns"):  # a Jaxpr
+                        walk(sub, out)
+                    elif hasattr(getattr(sub, "jaxpr", None), "eqns"):  # a ClosedJaxpr
+                        walk(sub.jaxpr, out)
+        return out
+
+    top = jax.make_jaxpr(fn)(*args).jaxpr
+    return {
+        e.params["name"]: walk(e.params["jaxpr"].jaxpr, set())
+        for e in top.eqns
+        if "jaxpr" in e.params and "name" in e.params
+    }

@@ -15,10 +15,12 @@ from helpers import (
     BAD_DICTS,
     BAD_K,
     CBAR,
+    DESIGN_PRIMITIVES,
     MALFORMED_TOML,
     UNSTABLE_COMP,
     adaptive_scenario,
     compiled_programs,
+    program_primitives,
     simulate_scenario,
 )
 
@@ -216,8 +218,47 @@ def test_a_weakly_typed_value_runs_without_a_new_compile():
     assert weak.network.F.weak_type
     with compiled_programs() as compiled:
         r_weak = nj.run(weak)
-    assert "jit(run)" not in compiled, compiled
+    assert not {"jit(_run)", "jit(_design_program)"} & set(compiled), compiled
     r = nj.run(eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(F, float)))
     assert float(r.metrics.sum_e2) != float(nj.run(sc).metrics.sum_e2)  # F is used
     for name in ("y", "u", "norm_M"):
         np.testing.assert_array_equal(getattr(r_weak, name), getattr(r, name), err_msg=name)
+
+
+def test_run_designs_in_a_program_of_its_own():
+    # `run` is two programs: the design, and the simulation, which runs none of the
+    # design's steps; a new horizon or plant compiles the simulation anew, not the design
+    sc = nj.scenario_from_dict({"simulation": {"t1": 0.3}})
+    programs = program_primitives(lambda s: nj.run(s), sc)
+    assert set(programs) == {"_design_program", "_run"}, programs
+    assert DESIGN_PRIMITIVES <= programs["_design_program"], programs["_design_program"]
+    assert not DESIGN_PRIMITIVES & programs["_run"], programs["_run"]
+    nj.run(sc)
+    longer = nj.scenario_from_dict({"simulation": {"t1": 0.31}})
+    other_plant = nj.scenario_from_dict({"simulation": {"t1": 0.3}, "plant": {"xi_power_z1": 3}})
+    with compiled_programs() as compiled:
+        runs = [nj.run(longer), nj.run(other_plant)]
+    assert compiled.count("jit(_run)") == 2 and "jit(_design_program)" not in compiled, compiled
+    # the same numbers as with the design traced into the simulation's own program
+    inside = eqx.filter_jit(lambda s: nj.simulate(nj.build(s), s.simulation))
+    for s, r in zip((longer, other_plant), runs, strict=True):
+        r_inside = inside(s)
+        (one,) = program_primitives(inside, s).values()
+        assert DESIGN_PRIMITIVES <= one
+        for name in ("y", "u", "u_nn", "norm_M"):
+            np.testing.assert_allclose(getattr(r, name), getattr(r_inside, name), rtol=1e-12)
+
+
+def test_assemble_refuses_a_design_of_another_size():
+    sc = nj.Scenario()
+    loop = nj.build(sc)
+    second_order = nj.LinearController.from_transfer_function([1.0, 1.0], [1.0, 3.0, 2.0])
+    other = nj.design(model=loop.model, controller=second_order, checks=False)
+    parts = {
+        name: getattr(loop, name)
+        for name in ("plant", "model", "controller", "command", "network", "M0", "N0")
+    }
+    with pytest.raises(ValueError, match="`design` is of a loop with 4 linear states.* have 3"):
+        nj.assemble(**parts, sample_period=0.01, delay_steps=20, window=3, design=other)
+    # the loop's own design fits (no error)
+    nj.assemble(**parts, sample_period=0.01, delay_steps=20, window=3, design=loop.design)

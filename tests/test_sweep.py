@@ -79,6 +79,30 @@ def test_draws_follow_the_perturbations(reference_sweep):
     np.testing.assert_allclose(float(nj.tracking_rms(r)), runs["nn_rms_error"][i], rtol=1e-10)
 
 
+def test_the_design_is_made_once_unless_a_perturbation_feeds_it(monkeypatch, reference_sweep):
+    # plant and command draws leave the design as it is: the chunks take it as an
+    # input, made once; the same runs as with every run designing its own loop
+    assert nj._sweep._designs(short_scenario(), reference_sweep.plan) is not None
+    monkeypatch.setattr(nj._sweep, "_designs", lambda *a: None)
+    inside = sweep(short_scenario(), PERTS, n=12, key=3, chunk_size=12, progress=False)
+    assert_same_runs(inside.runs, reference_sweep.runs, rtol=1e-12)
+
+
+def test_a_perturbed_design_setting_is_designed_in_every_run():
+    # the observer speed feeds the observer gain and P: each run designs its own loop,
+    # as a single run of its drawn scenario does
+    sc = short_scenario(1.0)
+    perts = [Perturbation("observer.speed", "uniform", relative=0.3)]
+    res = sweep(sc, perts, n=3, key=0, chunk_size=3, progress=False)
+    assert res.plan.param_names == ("observer.speed",)
+    speeds, rms = res.runs["params"][:, 0], res.runs["nn_rms_error"]
+    assert np.ptp(speeds) > 0.3
+    assert np.ptp(rms) > 1e-6 * np.max(rms)  # the speed matters within 1 s
+    for i in (0, 2):
+        drawn = dataclasses.replace(sc, observer=nj.ObserverConfig(speed=float(speeds[i])))
+        np.testing.assert_allclose(float(nj.tracking_rms(nj.run(drawn))), rms[i], rtol=1e-10)
+
+
 def _explicit_batch(sc):
     """A user's batch over a design parameter (the observer speed, so `assemble`'s
     Lyapunov solve is batched too) and the command amplitude."""

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from helpers import central_fd_richardson, compiled_programs
+from helpers import DESIGN_PRIMITIVES, central_fd_richardson, compiled_programs, program_primitives
 
 import nmp_jax as nj
 from nmp_jax._sweep import Perturbation
@@ -128,6 +128,38 @@ def test_auto_mode_is_forward_for_a_handful_of_scalars(all_params):
 def _fgk(t1):
     sc, tun = resolve_tunables(scenario(t1), ["F", "G", "k"])
     return sc, tuple(tun), initial_theta(sc, tun)
+
+
+def test_the_design_is_made_outside_the_gradient_unless_it_is_tuned(monkeypatch):
+    # F, G, k do not feed the design: the gradient's program takes it as an input, made
+    # once by a program of its own; the same loss and gradient as with the design
+    # traced into the gradient's program
+    sc, tun, theta = _fgk(3.0)
+    obj = Objective(sc, tun, WEIGHTS)
+    programs = program_primitives(
+        lambda th: nj._tune._gradient(nj._tune._designed(obj), th, "reverse"), theta
+    )
+    assert set(programs) == {"_design_program", "_value_and_grad"}, programs
+    assert not DESIGN_PRIMITIVES & programs["_value_and_grad"]
+    loss, g = gradient(obj, theta)
+    with monkeypatch.context() as m:
+        m.setattr(nj._tune, "_designed", lambda o: o)
+        (inside,) = program_primitives(lambda th: nj._tune._gradient(obj, th, "reverse"), theta)
+        assert inside == "_value_and_grad"
+        loss_in, g_in = gradient(obj, theta)
+    np.testing.assert_allclose(float(loss), float(loss_in), rtol=1e-13)
+    for k in g:
+        np.testing.assert_allclose(g[k], g_in[k], rtol=1e-11, atol=1e-15)
+    # Q feeds P, and the observer speed K and P: their design stays on the gradient path
+    # (their gradients: the finite-difference test above), and a given design is refused
+    sc_q, tun_q = resolve_tunables(scenario(3.0), ["F", "Q"])
+    obj_q = Objective(sc_q, tuple(tun_q), WEIGHTS)
+    assert nj._tune._designed(obj_q).design is None
+    with pytest.raises(nj.ScenarioError, match="design: is given, but 'Q' feeds the design"):
+        dataclasses.replace(obj_q, design=nj.design_of(sc_q, checks=False))
+    perts = (Perturbation("observer.speed", "uniform", relative=0.1),)
+    robust = Objective(sc, tun, WEIGHTS, perturbations=perts, batch=2)
+    assert nj._tune._designed(robust).design is None
 
 
 def test_auto_blocks_divide_the_steps_at_about_the_least_memory():
