@@ -368,7 +368,7 @@ def design(
     return eqx.tree_at(lambda d: d.P, d, P)
 
 
-_design = design  # for `assemble`, whose argument of that name shadows the function
+_make_design = design  # for `assemble`, whose argument of that name shadows the function
 
 
 @auto_axes_when_explicit
@@ -454,7 +454,7 @@ def assemble(
         ):
             raise ValueError("`disturbance.fault_plant` must have the same structure as `plant`.")
     if design is None:
-        design = _design(
+        design = _make_design(
             model=model,
             controller=controller,
             observer_variant=observer_variant,
