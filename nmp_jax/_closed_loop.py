@@ -359,13 +359,17 @@ def design(
         raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
     observer = ErrorObserver(A=A, C=C, K=K, bbar=bbar, variant=observer_variant)
     d = Design(ref, observer, compensator, Q, solve_lyapunov(A, Q))
-    if not checks:
-        return d
-    # runtime value checks (they also fire under jit), on P: the adaptive laws need it
-    P = d.P
-    for ok, message in d.checks():
+    return checked(d) if checks else d
+
+
+def checked(design: Design, verdicts: list[tuple[Array, str]] | None = None) -> Design:
+    """``design`` with its checks attached to ``P`` as ``eqx.error_if`` runtime checks
+    (they also fire under ``jit``; outside it, at once); ``verdicts``: its
+    :meth:`Design.checks`, if already evaluated."""
+    P = design.P
+    for ok, message in design.checks() if verdicts is None else verdicts:
         P = eqx.error_if(P, jnp.logical_not(ok), message)
-    return eqx.tree_at(lambda d: d.P, d, P)
+    return eqx.tree_at(lambda d: d.P, design, P)
 
 
 _make_design = design  # for `assemble`, whose argument of that name shadows the function

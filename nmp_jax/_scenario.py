@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._buffer import buffer_length
-from ._closed_loop import ClosedLoop, Design, assemble, design
+from ._closed_loop import ClosedLoop, Design, assemble, checked, design
 from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
@@ -220,10 +220,11 @@ def _compensator(
 
 
 @eqx.filter_jit
-def _design_program(model, controller, observer, Q, compensator, checks):
+def _design_program(model, controller, observer, Q, compensator):
     # its own compiled program, keyed by the design sections alone: one compile serves
-    # every plant, command, network and horizon of a design (run, sweeps, objectives)
-    return design(
+    # every plant, command, network and horizon of a design (run, sweeps, objectives,
+    # validate), with its checks' verdicts or without them
+    d = design(
         model=model,
         controller=controller,
         observer_variant=observer.variant,
@@ -231,8 +232,9 @@ def _design_program(model, controller, observer, Q, compensator, checks):
         observer_K=observer.K,
         Q=Q,
         compensator=_compensator(model, controller, compensator),
-        checks=checks,
+        checks=False,
     )
+    return d, d.checks()
 
 
 def design_of(scenario: Scenario, *, checks: bool = True) -> Design:
@@ -247,14 +249,14 @@ def design_of(scenario: Scenario, *, checks: bool = True) -> Design:
     checks
         Attach the design checks (``eqx.error_if``), as :func:`build` does.
     """
-    return _design_program(
-        scenario.model,
-        scenario.controller,
-        scenario.observer,
-        scenario.Q,
-        scenario.compensator,
-        checks,
-    )
+    d, verdicts = _design_verdicts(scenario)
+    return checked(d, verdicts) if checks else d
+
+
+def _design_verdicts(scenario: Scenario) -> tuple[Design, list[tuple[Array, str]]]:
+    """``design_of(scenario, checks=False)`` and its :meth:`~nmp_jax.Design.checks`."""
+    sc = scenario
+    return _design_program(sc.model, sc.controller, sc.observer, sc.Q, sc.compensator)
 
 
 def _disturbance(scenario: Scenario) -> Disturbance:
@@ -791,7 +793,7 @@ def validate(scenario: Scenario) -> None:
             np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0,
             "must be symmetric positive semi-definite",
         )
-    checks, finite = _design_verdicts(scenario)
+    d, checks = _design_verdicts(scenario)
     for ok, message in checks:
         if not bool(ok):
             section = message.split(":")[0]
@@ -799,7 +801,15 @@ def validate(scenario: Scenario) -> None:
             if section == "observer" and scenario.observer.K is None:
                 key = "observer.speed"
             raise ScenarioError(key, message.split(": ", 1)[1])
-    for name, ok in finite.items():
+    # the horizon, solver, Ts and d do not change the initial weights: fixed values for
+    # these static fields keep one compiled check per structure
+    neutral = dataclasses.replace(
+        scenario,
+        simulation=SimulationConfig(),
+        sample_period=1.0,
+        network=dataclasses.replace(scenario.network, delay=1.0),
+    )
+    for name, ok in _finite(neutral, d).items():
         _require(
             {"P": "lyapunov.Q", "M0": "network.M0", "N0": "network.N0"}[name],
             bool(ok),
@@ -807,25 +817,12 @@ def validate(scenario: Scenario) -> None:
         )
 
 
-def _design_verdicts(scenario: Scenario) -> tuple[list[tuple[Array, str]], dict[str, Array]]:
-    # the design needs neither the horizon and solver nor Ts and d: fixed values for
-    # these static fields keep one compiled check per design structure
-    neutral = dataclasses.replace(
-        scenario,
-        simulation=SimulationConfig(),
-        sample_period=1.0,
-        network=dataclasses.replace(scenario.network, delay=1.0),
-    )
-    return _design_verdicts_jit(neutral)
-
-
 @eqx.filter_jit
-def _design_verdicts_jit(scenario: Scenario) -> tuple[list[tuple[Array, str]], dict[str, Array]]:
-    # compiled, not eager: the eager design costs ~0.4 s of op-by-op dispatch, and
-    # loading (or fuzzing) many scenarios of one structure repeats it
-    loop = build(scenario, checks=False)
-    finite = {name: jnp.all(jnp.isfinite(getattr(loop, name))) for name in ("P", "M0", "N0")}
-    return loop.design.checks(), finite
+def _finite(scenario: Scenario, design: Design) -> dict[str, Array]:
+    # compiled, not eager: loading (or fuzzing) many scenarios of one structure repeats
+    # it; the design is an input, made by its own program
+    loop = build(scenario, checks=False, design=design)
+    return {name: jnp.all(jnp.isfinite(getattr(loop, name))) for name in ("P", "M0", "N0")}
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -230,7 +230,8 @@ def test_run_designs_in_a_program_of_its_own():
     # design's steps; a new horizon or plant compiles the simulation anew, not the design
     sc = nj.scenario_from_dict({"simulation": {"t1": 0.3}})
     programs = program_primitives(lambda s: nj.run(s), sc)
-    assert set(programs) == {"_design_program", "_run"}, programs
+    # and the design checks' eqx.error_if, on the design's P
+    assert set(programs) == {"_design_program", "_run", "branched_error_if_impl"}, programs
     assert DESIGN_PRIMITIVES <= programs["_design_program"], programs["_design_program"]
     assert not DESIGN_PRIMITIVES & programs["_run"], programs["_run"]
     nj.run(sc)
