@@ -31,6 +31,7 @@ from ._linear import eigenvalues
 from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
 from ._plant import AbstractPlant, CDC2002Plant
+from ._sharding import auto_axes_when_explicit
 from ._simulate import Result, SimulationConfig, simulate
 from ._solvers import SOLVERS
 
@@ -220,6 +221,7 @@ def _compensator(
 
 
 @eqx.filter_jit
+@auto_axes_when_explicit  # the checks' solves too, not only `design`'s
 def _design_program(model, controller, observer, Q, compensator):
     # its own compiled program, keyed by the design sections alone: one compile serves
     # every plant, command, network and horizon of a design (run, sweeps, objectives,
