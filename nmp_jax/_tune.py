@@ -355,11 +355,13 @@ class Objective(eqx.Module):
     checkpointing
         ``"blocks"`` or ``"treeverse"``: see :class:`SimulationConfig`.
     design
-        The scenario's design (:func:`nmp_jax.design_of`, ``checks=False``), if already
-        made. ``None`` (default): :func:`value`, :func:`gradient` and :func:`tune` make
-        it once, outside their compiled programs, when no tuned or perturbed setting
-        feeds it, and inside them (on the gradient path) otherwise. Giving it when one
-        does is an error: its derivative would be a silent zero.
+        The design (:func:`nmp_jax.design_of` of ``scenario``, ``checks=False``) that
+        calling the objective uses; ``None`` (default): it designs the loop itself.
+        :func:`value`, :func:`gradient` and :func:`tune` set it afresh from
+        ``scenario`` (so a stale one cannot reach them), made once outside their
+        compiled programs, when no tuned or perturbed setting feeds it; otherwise the
+        design stays inside them, on the gradient path. Giving it when such a setting
+        feeds it is an error: its derivative would be a silent zero.
     """
 
     scenario: Scenario
@@ -504,10 +506,12 @@ def _value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
 
 
 def _designed(objective: Objective) -> Objective:
-    """``objective`` with its design made now, by its own compiled program (one compile
-    per design structure), if no tuned or perturbed setting feeds it: the programs of
-    the loss and its gradient then take it as an input instead of compiling it in."""
-    if objective.design is not None or objective._feeds_design() is not None:
+    """``objective`` with the design of its scenario made now, by its own compiled
+    program (one compile per design structure), if no tuned or perturbed setting feeds
+    it: the programs of the loss and its gradient then take it as an input instead of
+    compiling it in. Made afresh even if one is given, which may be stale (a
+    ``dataclasses.replace`` of the scenario keeps it)."""
+    if objective._feeds_design() is not None:
         return objective
     return dataclasses.replace(objective, design=design_of(objective.scenario, checks=False))
 

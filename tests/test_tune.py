@@ -150,6 +150,13 @@ def test_the_design_is_made_outside_the_gradient_unless_it_is_tuned(monkeypatch)
     np.testing.assert_allclose(float(loss), float(loss_in), rtol=1e-13)
     for k in g:
         np.testing.assert_allclose(g[k], g_in[k], rtol=1e-11, atol=1e-15)
+    # a design carried over to another scenario is made afresh: the faster observer's
+    # loss, not the old one's
+    faster = dataclasses.replace(sc, observer=nj.ObserverConfig(speed=6.0))
+    stale = dataclasses.replace(nj._tune._designed(obj), scenario=faster)
+    fresh = value(Objective(faster, tun, WEIGHTS), theta)
+    assert abs(float(fresh) - float(value(obj, theta))) > 1e-6 * abs(float(fresh))
+    assert float(value(stale, theta)) == float(fresh)
     # Q feeds P, and the observer speed K and P: their design stays on the gradient path
     # (their gradients: the finite-difference test above), and a given design is refused
     sc_q, tun_q = resolve_tunables(scenario(3.0), ["F", "Q"])
