@@ -74,6 +74,7 @@ from ._sweep import sweep as sweep
 from ._tune import LossWeights as LossWeights
 from ._tune import Objective as Objective
 from ._tune import TuneResult as TuneResult
+from ._tune import apply_theta as apply_theta
 from ._tune import cvar as cvar
 from ._tune import evaluate_heldout as evaluate_heldout
 from ._tune import gradient as gradient
@@ -83,5 +84,6 @@ from ._tune import resolve_mode as resolve_mode
 from ._tune import resolve_tunables as resolve_tunables
 from ._tune import sensitivity as sensitivity
 from ._tune import tune as tune
+from ._tune import value as value
 
 __version__ = "0.1.0"

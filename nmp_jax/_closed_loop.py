@@ -305,7 +305,7 @@ def design(
     *,
     model: DesignModel,
     controller: LinearController,
-    observer_variant: ObserverVariant = "printed",
+    observer_variant: ObserverVariant = "known_input",
     observer_speed: Array | float = 3.0,
     observer_K: Array | None = None,
     Q: Array | None = None,
@@ -323,7 +323,8 @@ def design(
     controller
         The linear controller (3).
     observer_variant
-        ``"printed"`` (21) or ``"known_input"``.
+        ``"known_input"`` (the default, as in :class:`Scenario`) or ``"printed"`` (21), which
+        diverges in the paper's example (README, "The two observer variants").
     observer_speed
         Observer poles are ``speed x`` the poles of the error dynamics.
     observer_K
@@ -389,7 +390,7 @@ def assemble(
     delay_steps: int,
     window: int,
     network_enabled: bool = True,
-    observer_variant: ObserverVariant = "printed",
+    observer_variant: ObserverVariant = "known_input",
     observer_speed: Array | float = 3.0,
     observer_K: Array | None = None,
     Q: Array | None = None,
@@ -424,7 +425,8 @@ def assemble(
     window
         ``n1`` of (15), at least the plant's order.
     network_enabled
-        ``False`` gives the nominal (linear) loop, ``u_NN = 0``.
+        ``False``: ``u_NN = 0`` and frozen weights; the Section 4 compensator stays as
+        given (the nominal loop, the controller alone, also leaves it out).
     observer_variant, observer_speed, observer_K, Q, compensator, checks
         The arguments of :func:`design`, which ``assemble`` calls unless ``design`` is
         given.

@@ -1,4 +1,4 @@
-"""Linear error observer (21), in the two variants of PAPER.md section 5."""
+"""Linear error observer (21), in two variants (README, "The two observer variants")."""
 
 from __future__ import annotations
 

@@ -59,7 +59,7 @@ class CDC2002Plant(AbstractPlant):
 
     Field names read "row_term": ``z1_xi`` is the coefficient of ``xi`` in ``z1'``.
     Defaults are the paper's numbers; the powers of ``xi`` default to 1 (the stray
-    digits in the extracted text are read as figure tick labels, PAPER.md section 4).
+    digits in the extracted text are read as figure tick labels, the paper's Section 5).
     """
 
     xi_xi: Array = numeric(-2.0)

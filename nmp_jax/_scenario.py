@@ -292,7 +292,9 @@ def build(
     scenario
         The scenario.
     network_enabled
-        Override ``scenario.network.enabled`` (``False``: the nominal loop).
+        Override ``scenario.network.enabled`` (``False``: ``u_NN = 0``; the compensator
+        stays as the scenario sets it, so for the nominal loop, the controller alone,
+        use :func:`nominal_scenario`).
     checks
         Attach the design checks (``eqx.error_if``); :func:`validate` turns them off
         to evaluate them itself with messages naming the keys.
@@ -828,7 +830,14 @@ def _finite(scenario: Scenario, design: Design) -> dict[str, Array]:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file; see :data:`SCHEMA` for the keys."""
+    """Read and validate a scenario TOML file (the keys: README, "Scenario files";
+    ``nmp_jax._scenario.SCHEMA``). A bad file is a :class:`ScenarioError` naming the key.
+
+    Parameters
+    ----------
+    path
+        The TOML file.
+    """
     path = Path(path)
     try:
         text = path.read_text()

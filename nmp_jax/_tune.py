@@ -261,13 +261,35 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
 
 
 def initial_theta(scenario: Scenario, tunables: Sequence[Tunable]) -> dict[str, jax.Array]:
+    """The unconstrained parameters of ``tunables`` at ``scenario``'s values (the inverse
+    of :func:`apply_theta`): a log for a positive number, a Cholesky factor's log-diagonal
+    and lower triangle for ``Q``, the value itself otherwise.
+
+    Parameters
+    ----------
+    scenario
+        The scenario the values are read from (as :func:`resolve_tunables` returns it, with
+        a default ``Q`` made explicit).
+    tunables
+        The tunables, from :func:`resolve_tunables`.
+    """
     return {t.path: t.to_theta(jnp.asarray(_get(scenario, t.path), float)) for t in tunables}
 
 
 def apply_theta(
     scenario: Scenario, tunables: Sequence[Tunable], theta: dict[str, jax.Array]
 ) -> Scenario:
-    """The scenario with the tuned values put in. Traceable."""
+    """The scenario with the tuned values put in. Traceable.
+
+    Parameters
+    ----------
+    scenario
+        The scenario the values go into.
+    tunables
+        The tunables, from :func:`resolve_tunables`.
+    theta
+        Unconstrained parameters by path, as :func:`initial_theta` gives them.
+    """
     for t in tunables:
         scenario = _set(scenario, t.path, t.from_theta(theta[t.path]))
     return scenario

@@ -452,7 +452,11 @@ def make_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="simulate one scenario and write its arrays")
     s.add_argument("--config", help="scenario TOML (default: the paper's example)")
     s.add_argument("--out", required=True, help="output .npz")
-    s.add_argument("--no-network", action="store_true", help="the nominal loop (u_NN = 0)")
+    s.add_argument(
+        "--no-network",
+        action="store_true",
+        help="u_NN = 0, weights frozen (the Section 4 compensator stays as configured)",
+    )
     s.set_defaults(func=cmd_simulate)
     r = sub.add_parser("reproduce", help="reproduce Figs. 2 and 3 of the paper")
     r.add_argument("--out", required=True, help="output folder")
@@ -493,7 +497,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--robust", choices=("mean", "cvar"), default="mean")
     t.add_argument("--alpha", type=float, default=0.2, help="CVaR fraction")
-    t.add_argument("--steps", type=int, default=30)
+    t.add_argument("--steps", type=int, default=30, help="optimiser steps (default 30)")
     t.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (in theta)")
     t.add_argument("--patience", type=int, default=10, help="early stopping patience")
     t.add_argument("--seed", type=int, default=0)

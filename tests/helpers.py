@@ -3,7 +3,7 @@ independent NumPy/SciPy model of the paper's closed loop without the network.
 
 Everything "expected" in the suite comes from here or from SciPy, never from the code
 under test: the plant (27), the controller realisation of (30), ``Abar`` and ``br`` of
-(4) are written out by hand from PAPER.md.
+(4) are written out by hand from the paper.
 
 Compile-time budget: every distinct static configuration costs a JIT compile, so the
 tests reuse a few canonical configurations (``nominal_scenario``, ``adaptive_scenario``)
@@ -29,10 +29,10 @@ import nmp_jax as nj
 jax.config.update("jax_enable_x64", True)
 
 # --------------------------------------------------------------------------------------
-# The paper's numbers, written out by hand (PAPER.md sections 4 and 1)
+# The paper's numbers, written out by hand (the paper's Sections 5 and 2)
 # --------------------------------------------------------------------------------------
 
-#: Abar and br of (4) for the example (PAPER.md section 4)
+#: Abar and br of (4) for the example (the paper's Section 5)
 ABAR = np.array([[-1.0, -1.0, 1.6], [2.0, 1.0, 0.0], [-1.0, 0.0, -2.6]])
 BR = np.array([-1.0, 0.0, 1.0])
 CY = np.array([1.0, 0.0, 0.0])
@@ -61,7 +61,7 @@ def plant27(x: np.ndarray, u: float) -> np.ndarray:
 
 
 def delta1_formula(x):
-    """Stated uncertainty Delta1 = 0.1 z1 - 0.5 z2 (PAPER.md section 4)."""
+    """Stated uncertainty Delta1 = 0.1 z1 - 0.5 z2 (the paper's Section 5)."""
     _, z1, z2 = x
     return 0.1 * z1 - 0.5 * z2
 

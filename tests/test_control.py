@@ -2,8 +2,8 @@
 
 Expected values are independent of the code under test: transfer functions are
 evaluated here from the DesignModel's own matrices (numpy, ``c^T (sI - A)^{-1} b``) or
-from the input polynomials (``numpy.polyval``); the paper's numbers are PAPER.md
-section 4's. Tests that need python-control are skipped when it is absent; the
+from the input polynomials (``numpy.polyval``); the paper's numbers are those of
+its Section 5. Tests that need python-control are skipped when it is absent; the
 coefficient-list path (:func:`nmp_jax.design_model_from_transfer_function`) is tested
 regardless.
 """
@@ -22,7 +22,7 @@ import nmp_jax as nj
 OMEGA = np.logspace(-3, 3, 61)
 S = np.concatenate([1j * OMEGA, 0.37 + 1j * OMEGA[::7], -0.55 + 0.8j + OMEGA[::9]])
 
-#: the paper's (28) and (30), written out by hand (PAPER.md section 4)
+#: the paper's (28) and (30), written out by hand (the paper's Section 5)
 PAPER_MODEL = dict(F0=[[1.0]], g0=[2.0], h0=[-1.0], a=[-2.0], b=1.0)
 PAPER_NUM, PAPER_DEN = [1.0, -1.0], [1.0, 1.0, 0.0]  # (29): (s - 1) / (s (s + 1))
 PAPER_ABAR_EIG = np.array([-1.0, -0.8 - 0.6j, -0.8 + 0.6j])
@@ -93,7 +93,7 @@ def test_paper_controller(ct):
 
 
 def test_paper_reference_model(ct):
-    """Abar's eigenvalues and y_l / yc = (1 - s) / (s^2 + 1.6 s + 1) (PAPER.md section 4),
+    """Abar's eigenvalues and y_l / yc = (1 - s) / (s^2 + 1.6 s + 1) (the paper's Section 5),
     with the model and controller given as python-control objects."""
     dm, c = nj.design_from_control(
         ct.tf(PAPER_NUM, PAPER_DEN),

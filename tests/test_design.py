@@ -1,7 +1,7 @@
 """nmp_jax._design: design model (2), controller (3), reference model (4)-(6), and the
 uncertainties Delta1, Delta2 of the example.
 
-Expected values are PAPER.md section 4's hand-derived facts, closed-form transfer
+Expected values are hand-derived facts of the paper's Section 5, closed-form transfer
 functions, and scipy.signal.
 """
 

@@ -31,7 +31,7 @@ def _spd(rng, n):
 
 
 def test_paper_controller_realisation():
-    # -(s+1)/(s+2.6) = -1 + 1.6/(s+2.6): Ac=-2.6, bc=1, cc=1.6, dc=-1 (PAPER.md section 4)
+    # -(s+1)/(s+2.6) = -1 + 1.6/(s+2.6): Ac=-2.6, bc=1, cc=1.6, dc=-1 (the paper's Section 5)
     A, b, c, d = nj.transfer_function_to_ss([-1.0, -1.0], [1.0, 2.6])
     np.testing.assert_allclose(np.asarray(A), [[-2.6]], rtol=0, atol=1e-15)
     np.testing.assert_allclose(np.asarray(b), [1.0], rtol=0, atol=1e-15)

@@ -22,7 +22,7 @@ def np_sigma_prime(N, eta, slope):
 
 
 def np_weight_rates(M, N, eta, E_hat, P, bbar, F, G, k, bias, slope):
-    """(22), written directly from PAPER.md section 2 with explicit matrices."""
+    """(22), written directly from the paper's Section 3 with explicit matrices."""
     sig = np_sigma(N, eta, bias, slope)
     sp = np_sigma_prime(N, eta, slope)
     r = E_hat @ P @ bbar  # E_hat^T P bbar, a scalar

@@ -263,3 +263,19 @@ def test_assemble_refuses_a_design_of_another_size():
         nj.assemble(**parts, sample_period=0.01, delay_steps=20, window=3, design=other)
     # the loop's own design fits (no error)
     nj.assemble(**parts, sample_period=0.01, delay_steps=20, window=3, design=loop.design)
+
+
+def test_assemble_defaults_to_the_scenarios_observer():
+    # the printed observer (21) diverges in the example, so neither entry point defaults to it
+    loop = nj.build(nj.Scenario())
+    parts = {
+        name: getattr(loop, name)
+        for name in ("plant", "model", "controller", "command", "network", "M0", "N0")
+    }
+    own = nj.assemble(
+        **parts, sample_period=0.01, delay_steps=20, window=3, compensator=loop.compensator
+    )
+    assert own.observer.variant == loop.observer.variant == "known_input"
+    # eager design against build's compiled one: the pole placement agrees to ~1e-10
+    np.testing.assert_allclose(own.observer.K, loop.observer.K, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(own.P, loop.P, rtol=1e-8, atol=1e-10)

@@ -331,7 +331,7 @@ def test_forward_mode_form_gives_the_same_tangents():
 
 
 def test_printed_observer_diverges_in_the_example():
-    # PAPER.md section 5: observer (21) as printed does not see u_NN; in the example
+    # observer (21) as printed does not see u_NN; in the example
     # the adaptive loop with it blows up within a few seconds (README)
     s = adaptive_scenario(observer={"variant": "printed"})
     r = simulate_scenario(s)
