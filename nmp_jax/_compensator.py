@@ -52,6 +52,15 @@ def design_compensator(
       and unit measurement noise; large ``ltr_q`` recovers the LQR loop at the input.
 
     So ``A_dc = Abar - bbar K - Lf Cbar``, ``B_dc = Lf``, ``c_dc = -K``, ``d_dc = 0``.
+
+    Parameters
+    ----------
+    Abar, bbar, Cbar
+        The error dynamics (19)-(20).
+    lqr_Q, lqr_R
+        The LQR's state and input weights.
+    ltr_q
+        The LTR's recovery gain.
     """
     n, p = Abar.shape[0], Cbar.shape[0]
     R = jnp.reshape(jnp.asarray(lqr_R, Abar.dtype), (1, 1))
@@ -65,7 +74,15 @@ def design_compensator(
 def augmented_error_matrix(
     Abar: Array, bbar: Array, Cbar: Array, compensator: Compensator
 ) -> Array:
-    """``L`` of (26): the error dynamics closed by the compensator."""
+    """``L`` of (26): the error dynamics closed by the compensator.
+
+    Parameters
+    ----------
+    Abar, bbar, Cbar
+        The error dynamics (19)-(20).
+    compensator
+        The compensator (24).
+    """
     c = compensator
     return jnp.block(
         [

@@ -421,6 +421,11 @@ def to_control(obj: DesignModel | LinearController | ReferenceModel):
     - :class:`DesignModel`: ``u -> y``, state ``[xi; zl]``.
     - :class:`LinearController`: ``yc - y -> u_ec``, state ``xc``.
     - :class:`ReferenceModel`: ``yc -> y_l``, state ``x_l`` of (4).
+
+    Parameters
+    ----------
+    obj
+        The design model, controller or reference model.
     """
     control = _control()
     if isinstance(obj, DesignModel):

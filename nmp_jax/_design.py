@@ -146,7 +146,15 @@ class ReferenceModel(eqx.Module):
 
 
 def reference_model(model: DesignModel, controller: LinearController) -> ReferenceModel:
-    """Assemble ``Abar`` and ``br`` of (4) from the design model and the controller."""
+    """Assemble ``Abar`` and ``br`` of (4) from the design model and the controller.
+
+    Parameters
+    ----------
+    model
+        The design model (2).
+    controller
+        The linear controller (3).
+    """
     Am, bm, cm, Bz = model.matrices()
     r, q, nc = model.relative_degree, model.F0.shape[0], controller.order
     Ac, bc, cc, dc = controller.Ac, controller.bc, controller.cc, controller.dc

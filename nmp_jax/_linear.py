@@ -57,6 +57,13 @@ def solve_lyapunov(A: Array, Q: Array) -> Array:
 
     Kronecker form, ``(I kron A^T + A^T kron I) vec(P) = -vec(Q)``; the result is
     symmetrised. Non-finite if ``A`` has eigenvalue pairs with ``l_i + l_j = 0``.
+
+    Parameters
+    ----------
+    A
+        Square, ``(n, n)``.
+    Q
+        The right-hand side, ``(n, n)``.
     """
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
@@ -68,7 +75,15 @@ def solve_lyapunov(A: Array, Q: Array) -> Array:
 
 
 def solve_sylvester(A: Array, B: Array, C: Array) -> Array:
-    """Solve ``A X + X B = C`` for ``X`` (Kronecker form)."""
+    """Solve ``A X + X B = C`` for ``X`` (Kronecker form).
+
+    Parameters
+    ----------
+    A, B
+        Square, ``(n, n)`` and ``(m, m)``, with no ``eig(A) + eig(B) = 0``.
+    C
+        The right-hand side, ``(n, m)``.
+    """
     n, m = A.shape[0], B.shape[0]
     lhs = jnp.kron(jnp.eye(m, dtype=A.dtype), A) + jnp.kron(B.T, jnp.eye(n, dtype=A.dtype))
     x = jnp.linalg.solve(lhs, C.T.reshape(-1))
@@ -80,6 +95,11 @@ def is_hurwitz(A: Array) -> Array:
 
     Lyapunov's test (``A^T P + P A = -I`` has a positive definite solution), which needs
     only a linear solve and a symmetric eigenvalue problem, so it traces on any backend.
+
+    Parameters
+    ----------
+    A
+        Square, ``(n, n)``.
     """
     P = solve_lyapunov(A, jnp.eye(A.shape[0], dtype=A.dtype))
     ok = jnp.all(jnp.isfinite(P))
@@ -105,6 +125,13 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
     unique, well conditioned (on the paper's example its gains are within 1.6x of
     ``scipy.signal.place_poles``'s robust ones), and smooth in ``A``, ``C``, ``speed``.
     Needs ``speed * l_i != l_j`` for all eigenvalues ``l`` of ``A``.
+
+    Parameters
+    ----------
+    A, C
+        The observed system ``E' = A E``, ``z = C E``.
+    speed
+        The factor on ``eig(A)`` (the paper's 3).
     """
     n, p = A.shape[0], C.shape[0]
     F = jnp.asarray(speed, dtype=A.dtype) * A
@@ -128,6 +155,15 @@ def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = 40) -> Arra
     Newton-Kleinman iteration on the algebraic Riccati equation, from ``K0 = 0``; this
     needs ``A`` Hurwitz (true wherever we call it: the error dynamics ``Abar``).
     Each iteration is one Lyapunov solve; convergence is quadratic.
+
+    Parameters
+    ----------
+    A, B
+        The system; ``A`` Hurwitz.
+    Q, R
+        State and input weights (``Q`` positive semidefinite, ``R`` positive definite).
+    iterations
+        Newton-Kleinman iterations (a fixed count, so the solve is traceable).
     """
     Rinv = jnp.linalg.inv(R)
 
@@ -141,7 +177,17 @@ def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = 40) -> Arra
 
 
 def kalman_gain(A: Array, C: Array, W: Array, V: Array, *, iterations: int = 40) -> Array:
-    """Steady-state Kalman filter gain ``L`` (``A - L C`` stable); dual of :func:`lqr`."""
+    """Steady-state Kalman filter gain ``L`` (``A - L C`` stable); dual of :func:`lqr`.
+
+    Parameters
+    ----------
+    A, C
+        The system ``x' = A x + w``, ``y = C x + v``; ``A`` Hurwitz.
+    W, V
+        Covariances of the process noise ``w`` and of the measurement noise ``v``.
+    iterations
+        Newton-Kleinman iterations.
+    """
     return lqr(A.T, C.T, W, V, iterations=iterations).T
 
 

@@ -11,19 +11,37 @@ from ._simulate import Result
 
 
 def tracking_rms(result: Result) -> Array:
-    """RMS of ``y_ref - y`` over the sample instants before any divergence."""
+    """RMS of ``y_ref - y`` over the sample instants before any divergence.
+
+    Parameters
+    ----------
+    result
+        The run (its running metrics: every sample, whatever ``save_every``).
+    """
     m = result.metrics
     return jnp.sqrt(m.sum_e2 / jnp.maximum(m.count, 1))
 
 
 def tracking_max(result: Result) -> Array:
-    """``max |y_ref - y|`` over the sample instants before any divergence."""
+    """``max |y_ref - y|`` over the sample instants before any divergence.
+
+    Parameters
+    ----------
+    result
+        The run (its running metrics: every sample, whatever ``save_every``).
+    """
     return result.metrics.max_abs_e
 
 
 def run_metrics(result: Result) -> dict[str, Array]:
     """The per-run metrics: status, RMS and max tracking error, max ``|u|`` and
-    ``|u_NN|``, final weight norms and divergence time (``inf`` if none)."""
+    ``|u_NN|``, final weight norms and divergence time (``inf`` if none).
+
+    Parameters
+    ----------
+    result
+        The run.
+    """
     return dict(
         status=result.status,
         t_diverged=result.t_diverged,

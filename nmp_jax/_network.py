@@ -101,6 +101,19 @@ def initial_weights(
     """Initial weights: ``N0 ~ scale * U(-1, 1)``, ``M0 = 0`` **[choice]**.
 
     ``M0 = 0`` makes ``u_NN(0) = 0``, so the adaptive loop starts as the linear one.
+
+    Parameters
+    ----------
+    hidden
+        ``n2``, the hidden units.
+    n_eta
+        Length of the input vector ``eta`` (15), its leading 1 included.
+    scale
+        Half-width of ``N0``'s uniform draw.
+    key
+        PRNG key of the draw.
+    dtype
+        The weights' dtype.
     """
     N0 = jnp.asarray(scale, dtype) * jax.random.uniform(
         key, (n_eta, hidden), dtype=dtype, minval=-1.0, maxval=1.0

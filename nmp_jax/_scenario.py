@@ -341,7 +341,16 @@ def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
     """``simulate(build(scenario), scenario.simulation)``, jit-compiled as two programs:
     the design (:func:`design_of`, compiled once per design structure, whatever the
     horizon, plant or command) and the simulation. Under ``jit``, ``vmap`` or ``grad``
-    both are traced into the caller's program, the design on the gradient path."""
+    both are traced into the caller's program, the design on the gradient path.
+
+    Parameters
+    ----------
+    scenario
+        The scenario.
+    network_enabled
+        Override ``scenario.network.enabled`` (``False``: ``u_NN = 0``, the compensator
+        kept; :func:`nominal_scenario` gives the nominal loop).
+    """
     return _run(scenario, design_of(scenario), network_enabled)
 
 
@@ -453,6 +462,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     ScenarioError
         For unknown sections or keys, wrong types or shapes, bad values, and designs
         that fail the method's conditions; the message names the key.
+
+    Parameters
+    ----------
+    data
+        Sections to dicts of keys, as ``tomllib`` parses a scenario file.
     """
     if not isinstance(data, dict):
         raise ScenarioError("scenario", "must be a table of sections")
@@ -779,6 +793,11 @@ def validate(scenario: Scenario) -> None:
 
     Abar Hurwitz (the controller stabilises the design model), ``Q`` positive definite,
     ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
+
+    Parameters
+    ----------
+    scenario
+        The scenario to check.
     """
     _ = scenario.delay_steps  # d a whole multiple of Ts (raises naming network.delay)
     ref = reference_model(scenario.model, scenario.controller)
@@ -847,7 +866,15 @@ def load_scenario(path: str | Path) -> Scenario:
 
 
 def loads_scenario(text: str, *, source: str = "<string>") -> Scenario:
-    """Parse and validate scenario TOML text."""
+    """Parse and validate scenario TOML text (the keys: README, "Scenario files").
+
+    Parameters
+    ----------
+    text
+        The TOML text.
+    source
+        The name of where the text came from, for error messages.
+    """
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -859,6 +886,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
     """The scenario as nested plain data, the inverse of :func:`scenario_from_dict`.
 
     Only scenarios whose plant is the paper's :class:`CDC2002Plant` can be written.
+
+    Parameters
+    ----------
+    scenario
+        The scenario.
     """
     if not isinstance(scenario.plant, CDC2002Plant):
         raise ValueError("only scenarios with a CDC2002Plant plant can be written as TOML")
@@ -962,7 +994,13 @@ def _toml_value(v: Any) -> str:
 
 
 def scenario_to_toml(scenario: Scenario) -> str:
-    """TOML text that :func:`loads_scenario` reads back to the same scenario."""
+    """TOML text that :func:`loads_scenario` reads back to the same scenario.
+
+    Parameters
+    ----------
+    scenario
+        The scenario (its plant a :class:`CDC2002Plant`).
+    """
     lines = []
     for section, table in scenario_to_dict(scenario).items():
         lines.append(f"[{section}]")

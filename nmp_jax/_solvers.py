@@ -133,6 +133,13 @@ def make_solver(
 
     Implicit solvers get a ``VeryChord`` root finder with the given tolerances (on
     fixed steps there is no step-size controller to lend its tolerances).
+
+    Parameters
+    ----------
+    name
+        The solver's name.
+    root_rtol, root_atol
+        Tolerances of an implicit solver's root finder (ignored by explicit ones).
     """
     if name == "euler":
         return diffrax.Euler()

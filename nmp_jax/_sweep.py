@@ -114,7 +114,14 @@ class Perturbation:
 
 
 def default_perturbations(scenario: Scenario) -> list[Perturbation]:
-    """+/-20 % uniform on every plant coefficient, command amplitude ``U[0.5, 2.0]``."""
+    """+/-20 % uniform on every plant coefficient, command amplitude ``U[0.5, 2.0]``.
+
+    Parameters
+    ----------
+    scenario
+        Unused: the same perturbations for every scenario (the argument keeps the
+        signature of a scenario-dependent default).
+    """
     del scenario
     return [
         Perturbation("plant.*", "uniform", relative=0.2),
@@ -302,7 +309,13 @@ def perturbed(
 def nominal_scenario(scenario: Scenario) -> Scenario:
     """The nominal loop of a scenario: the linear controller alone (no NN, no
     Section 4 compensator). ``Q`` and an explicit observer ``K`` belong to the adaptive
-    element (and are sized for the compensated error), so they are dropped."""
+    element (and are sized for the compensated error), so they are dropped.
+
+    Parameters
+    ----------
+    scenario
+        The scenario whose nominal loop is wanted.
+    """
     return dataclasses.replace(
         scenario,
         network=dataclasses.replace(scenario.network, enabled=False),
@@ -650,7 +663,13 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
 
 def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any]]:
     """Read a sweep TOML: ``[[perturbation]]`` tables and an optional ``[sweep]`` table
-    (``n``, ``seed``, ``chunk_size``, ``traces``)."""
+    (``n``, ``seed``, ``chunk_size``, ``traces``).
+
+    Parameters
+    ----------
+    path
+        The TOML file; a bad one is a :class:`ScenarioError` naming the key.
+    """
     from ._scenario import tomllib
 
     path = Path(path)

@@ -71,6 +71,15 @@ def loss_terms(result: Result, sample_period: float, t1: float) -> dict[str, jax
     - ``effort``: ``int u^2 dt``
     - ``weight_norm``: ``|M|^2 + |N|_F^2`` at the end
     - ``divergence``: ``1 - t_div / t1`` if the run diverged, else 0
+
+    Parameters
+    ----------
+    result
+        The run.
+    sample_period
+        ``Ts``, the rectangle rule's width.
+    t1
+        The horizon, which the divergence term is relative to.
     """
     m = result.metrics
     alive = result.status == Status.FINISHED
@@ -90,7 +99,15 @@ def weighted_loss(terms: dict[str, jax.Array], weights: LossWeights) -> jax.Arra
 
 
 def cvar(losses: jax.Array, alpha: float) -> jax.Array:
-    """Conditional value at risk: the mean of the worst ``alpha`` fraction of ``losses``."""
+    """Conditional value at risk: the mean of the worst ``alpha`` fraction of ``losses``.
+
+    Parameters
+    ----------
+    losses
+        One loss per run, shape ``(B,)``.
+    alpha
+        The fraction in ``(0, 1]``; the worst ``ceil(alpha B)`` losses are averaged.
+    """
     if not 0 < alpha <= 1:
         raise ValueError(f"`alpha` must lie in (0, 1], got {alpha}.")
     return jnp.mean(jnp.sort(losses)[-cvar_count(losses.shape[0], alpha) :])
@@ -193,6 +210,14 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
     Raises :class:`ScenarioError` naming the parameter when it cannot be tuned by
     gradient: structural or integer settings, and settings the scenario does not use
     (whose gradient would be a silent zero).
+
+    Parameters
+    ----------
+    scenario
+        The scenario whose settings are tuned.
+    names
+        Short names (``ALIASES``: ``F``, ``G``, ``k``, ``Q``, ``speed``, ...) or dotted
+        paths (``network.slope``, ``plant.z1_xi``).
     """
     if not names:
         raise ScenarioError("params", "name at least one parameter")
@@ -517,7 +542,15 @@ class Objective(eqx.Module):
 
 
 def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
-    """The objective at ``theta``, jit-compiled (shared by objectives of one structure)."""
+    """The objective at ``theta``, jit-compiled (shared by objectives of one structure).
+
+    Parameters
+    ----------
+    objective
+        The objective; its design is made afresh from its scenario.
+    theta
+        Unconstrained parameters by path (:func:`initial_theta`).
+    """
     return _value(_designed(objective), theta)
 
 
@@ -714,7 +747,15 @@ def _fingerprint(objective: Objective) -> dict[str, str]:
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
     """``|d loss / d theta|`` per parameter (for log-scaled ones: the change of the loss
-    per relative change of the parameter). Ranks what matters most."""
+    per relative change of the parameter). Ranks what matters most.
+
+    Parameters
+    ----------
+    objective
+        The objective differentiated (reverse mode).
+    theta
+        Where: unconstrained parameters by path (:func:`initial_theta`).
+    """
     _, g = gradient(objective, theta)
     return {k: float(jnp.linalg.norm(v)) for k, v in g.items()}
 
@@ -969,6 +1010,24 @@ def evaluate_heldout(
     Both are run (with the NN) on the same draws ``first_index .. first_index + n - 1``,
     which must be disjoint from ``training_indices``; the result reports the RMS error,
     bounded-run rate and the paired improvement.
+
+    Parameters
+    ----------
+    default, tuned
+        The two scenarios compared.
+    perturbations
+        What each draw perturbs (as in :func:`sweep`).
+    n
+        Number of held-out draws.
+    key
+        Seed of the draws; the training draws must have used the same seed for
+        ``training_indices`` to mean anything.
+    first_index
+        Index of the first held-out draw in the seed's sequence.
+    training_indices
+        The draws the tuning trained on; an overlap is a ``ValueError``.
+    chunk_size
+        Runs per ``vmap`` chunk.
     """
     from ._sweep import sweep, wilson_interval
 
