@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -404,6 +405,39 @@ SCHEMA: dict[str, dict[str, str]] = {
 }  # fmt: skip
 
 
+_POSITIVE = (lambda v: v > 0, "must be > 0")
+_NON_NEGATIVE = (lambda v: v >= 0, "must be >= 0")
+_SEED = (lambda v: 0 <= v < 2**31, "must lie in [0, 2**31)")
+
+#: the values a bounded setting may take: (test, what the message says). The loader
+#: checks a file's values against it, and a sweep the values its draws can reach.
+BOUNDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "command.period": _POSITIVE,
+    "network.F": (_POSITIVE[0], "adaptation gain must be > 0"),
+    "network.G": (_POSITIVE[0], "adaptation gain must be > 0"),
+    "network.k": (_NON_NEGATIVE[0], "sigma-modification gain must be >= 0"),
+    "network.hidden": (lambda v: v >= 1, "must be >= 1"),
+    "network.window": (lambda v: v >= 1, "must be >= 1"),
+    "network.delay": _POSITIVE,
+    "network.slope": _POSITIVE,
+    "network.init_seed": _SEED,
+    "network.init_scale": _NON_NEGATIVE,
+    "observer.speed": (lambda v: v > 0 and v != 1.0, "must be > 0 and != 1"),
+    "compensator.lqr_R": _POSITIVE,
+    "compensator.ltr_q": _POSITIVE,
+    "disturbance.noise_std": _NON_NEGATIVE,
+    "disturbance.noise_seed": _SEED,
+    "disturbance.saturation": _POSITIVE,
+}
+
+
+def _check_bounds(key: str, value: Any) -> None:
+    """Raise :class:`ScenarioError` naming ``key`` if ``value`` lies outside its
+    :data:`BOUNDS` (a setting without bounds passes)."""
+    if key in BOUNDS and not BOUNDS[key][0](value):
+        raise ScenarioError(key, f"{BOUNDS[key][1]}, got {value}")
+
+
 def _typed(key: str, kind: str, v: Any) -> Any:
     """Check one value's type (and finiteness); return it as a Python/NumPy value."""
     if kind == _BOOL:
@@ -425,6 +459,8 @@ def _typed(key: str, kind: str, v: Any) -> Any:
             raise ScenarioError(key, f"must be finite, got {v!r}")
         return float(v)
     ndim = 2 if kind == _MATRIX else 1
+    if _holds_bool(v):
+        raise ScenarioError(key, f"must be a {kind} of numbers, got {v!r}")
     try:
         a = np.asarray(v, dtype=float)
     except (TypeError, ValueError):
@@ -436,6 +472,13 @@ def _typed(key: str, kind: str, v: Any) -> Any:
     if not np.all(np.isfinite(a)):
         raise ScenarioError(key, "must hold finite numbers only")
     return a
+
+
+def _holds_bool(v: Any) -> bool:
+    """Whether a (nested) list holds a bool, which NumPy would take as 0 or 1."""
+    if isinstance(v, list | tuple):
+        return any(_holds_bool(x) for x in v)
+    return isinstance(v, bool | np.bool_)
 
 
 def _require(key: str, ok: bool, message: str) -> None:
@@ -485,6 +528,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         for s in SCHEMA
     }
     sim, cmd, pl, md, ct, net, obs, lya, cmp, dist, flt = (v[s] for s in SCHEMA)
+    for section, table in v.items():
+        for k, x in table.items():
+            _check_bounds(f"{section}.{k}", x)
 
     # -- simulation
     for k in ("t1", "sample_period", "rtol", "atol", "divergence_bound"):
@@ -520,8 +566,6 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
             cmd["kind"] in COMMAND_KINDS,
             f"must be one of {COMMAND_KINDS}, got {cmd['kind']!r}",
         )
-    if "period" in cmd:
-        _require("command.period", cmd["period"] > 0, f"must be > 0, got {cmd['period']}")
     command = Command(**cmd)
 
     # -- plant
@@ -609,26 +653,6 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         controller = _paper_controller()
 
     # -- network
-    for k in ("F", "G"):
-        if k in net:
-            _require(f"network.{k}", net[k] > 0, f"adaptation gain must be > 0, got {net[k]}")
-    if "k" in net:
-        _require(
-            "network.k", net["k"] >= 0, f"sigma-modification gain must be >= 0, got {net['k']}"
-        )
-    for k in ("hidden", "window"):
-        if k in net:
-            _require(f"network.{k}", net[k] >= 1, f"must be >= 1, got {net[k]}")
-    for k in ("delay", "slope"):
-        if k in net:
-            _require(f"network.{k}", net[k] > 0, f"must be > 0, got {net[k]}")
-    for k, tbl, sec in (("init_seed", net, "network"), ("noise_seed", None, "disturbance")):
-        if tbl is not None and k in tbl:
-            _require(f"{sec}.{k}", 0 <= tbl[k] < 2**31, f"must lie in [0, 2**31), got {tbl[k]}")
-    if "init_scale" in net:
-        _require(
-            "network.init_scale", net["init_scale"] >= 0, f"must be >= 0, got {net['init_scale']}"
-        )
     network = NetworkConfig(**net)
     _require(
         "network.window",
@@ -656,12 +680,6 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
             obs["variant"] in OBSERVER_VARIANTS,
             f"must be one of {OBSERVER_VARIANTS}, got {obs['variant']!r}",
         )
-    if "speed" in obs:
-        _require(
-            "observer.speed",
-            obs["speed"] > 0 and obs["speed"] != 1.0,
-            f"must be > 0 and != 1, got {obs['speed']}",
-        )
     observer = ObserverConfig(**obs)
 
     # -- compensator
@@ -671,30 +689,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         len(explicit) in (0, 4),
         f"explicit matrices need all of A, B, c, d; got only {explicit}",
     )
-    for k in ("lqr_R", "ltr_q"):
-        if k in cmp:
-            _require(f"compensator.{k}", cmp[k] > 0, f"must be > 0, got {cmp[k]}")
     compensator = CompensatorConfig(**cmp)
 
     # -- disturbance and fault
-    if "noise_std" in dist:
-        _require(
-            "disturbance.noise_std",
-            dist["noise_std"] >= 0,
-            f"must be >= 0, got {dist['noise_std']}",
-        )
-    if "noise_seed" in dist:
-        _require(
-            "disturbance.noise_seed",
-            0 <= dist["noise_seed"] < 2**31,
-            f"must lie in [0, 2**31), got {dist['noise_seed']}",
-        )
-    if "saturation" in dist:
-        _require(
-            "disturbance.saturation",
-            dist["saturation"] > 0,
-            f"must be > 0, got {dist['saturation']}",
-        )
     disturbance = DisturbanceConfig(**dist)
     if "coefficient" in flt:
         _require(
@@ -803,6 +800,12 @@ def validate(scenario: Scenario) -> None:
     ref = reference_model(scenario.model, scenario.controller)
     nx, nz = ref.Abar.shape[0], ref.Cbar.shape[0]
     _shape_checks(scenario, nx, nz)
+    _require(
+        "controller",
+        bool(np.all(np.isfinite(np.asarray(ref.Abar)))),
+        "Abar of (4) is not finite: the controller's coefficients overflow (a leading "
+        "denominator coefficient near zero?)",
+    )
     ev = eigenvalues(ref.Abar)
     _require(
         "controller",
@@ -858,11 +861,19 @@ def load_scenario(path: str | Path) -> Scenario:
         The TOML file.
     """
     path = Path(path)
+    return loads_scenario(read_text(path), source=str(path))
+
+
+def read_text(path: Path) -> str:
+    """The text of a TOML file, or a :class:`ScenarioError` naming ``path``."""
     try:
-        text = path.read_text()
+        return path.read_text(encoding="utf-8")
     except OSError as e:
         raise ScenarioError(str(path), f"cannot read the file ({e.strerror})") from None
-    return loads_scenario(text, source=str(path))
+    except UnicodeDecodeError as e:
+        raise ScenarioError(
+            str(path), f"not a UTF-8 text file ({e.reason} at byte {e.start})"
+        ) from None
 
 
 def loads_scenario(text: str, *, source: str = "<string>") -> Scenario:

@@ -28,11 +28,14 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._closed_loop import Design
 from ._fields import finite_or_none, strongly_typed
 from ._metrics import run_metrics
+from ._observer import OBSERVER_VARIANTS
 from ._scenario import (
+    BOUNDS,
     Scenario,
     ScenarioError,
     build,
     design_of,
+    read_text,
     require_int,
     scenario_to_toml,
     touches_design,
@@ -91,7 +94,15 @@ class Perturbation:
     values: tuple | None = None
 
     def __post_init__(self):
+        if not isinstance(self.path, str):
+            raise ScenarioError("perturbation.path", f"must be a string, got {self.path!r}")
         key = f"perturbation {self.path!r}"
+        for name in ("low", "high", "relative", "mean", "std"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, _finite_number(f"{key}.{name}", value))
+        if self.std is not None and self.std < 0:
+            raise ScenarioError(f"{key}.std", f"must be >= 0, got {self.std}")
         if self.kind not in KINDS:
             raise ScenarioError(key, f"kind must be one of {KINDS}, got {self.kind!r}")
         if self.kind == "uniform":
@@ -104,11 +115,19 @@ class Perturbation:
         if self.kind == "normal" and self.std is None and self.relative is None:
             raise ScenarioError(key, "normal needs std, or relative")
         if self.kind in ("grid", "structural"):
-            if not self.values:
+            if isinstance(self.values, str) or not isinstance(self.values, Sequence | np.ndarray):
+                raise ScenarioError(f"{key}.values", f"must be a list, got {self.values!r}")
+            if not len(self.values):
                 raise ScenarioError(key, f"{self.kind} needs a non-empty list of values")
             object.__setattr__(self, "values", tuple(self.values))
         if self.kind == "structural" and self.path not in STRUCTURAL:
             raise ScenarioError(key, f"structural paths are {STRUCTURAL}")
+        if self.kind == "grid":
+            values = tuple(_finite_number(f"{key}.values", v) for v in self.values)
+            object.__setattr__(self, "values", values)
+        if self.kind == "structural":
+            for v in self.values:
+                _check_structural(f"{key}.values", self.path, v)
         if self.kind != "structural" and self.path in STRUCTURAL:
             raise ScenarioError(key, f"{self.path} is structural: use kind = 'structural'")
 
@@ -213,6 +232,52 @@ class SweepPlan:
         return tuple(p for p, _ in self.draws) + tuple(p for p, _ in self.grids)
 
 
+def _finite_number(key: str, value: Any) -> Any:
+    """``value`` unchanged if it is one finite real number (a bool is not), else a
+    :class:`ScenarioError` naming ``key``. A traced value is taken as it is."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    a = np.asarray(value) if not isinstance(value, str | bool) else None
+    if a is None or a.ndim != 0 or a.dtype.kind not in "iuf":
+        raise ScenarioError(key, f"must be a number, got {value!r}")
+    if not np.isfinite(a):
+        raise ScenarioError(key, f"must be finite, got {value!r}")
+    return value
+
+
+def _check_structural(key: str, path: str, value: Any) -> None:
+    """The value of a structural variant is of the kind its setting takes."""
+    if path in ("network.hidden", "network.window"):
+        require_int(key, value, 1)
+    elif path == "network.delay":
+        if _finite_number(key, value) <= 0:
+            raise ScenarioError(key, f"must be > 0, got {value!r}")
+    elif path == "compensator.enabled":
+        if not isinstance(value, bool):
+            raise ScenarioError(key, f"must be true or false, got {value!r}")
+    elif path == "observer.variant" and value not in OBSERVER_VARIANTS:
+        raise ScenarioError(key, f"must be one of {OBSERVER_VARIANTS}, got {value!r}")
+
+
+def _reach(p: Perturbation, nominal: Any) -> tuple:
+    """The extreme values a random draw can take (none for a normal draw, which is
+    unbounded, or a relative draw of a traced nominal)."""
+    if p.kind != "uniform":
+        return ()
+    if p.relative is None:
+        return (p.low, p.high)
+    if isinstance(nominal, jax.core.Tracer):
+        return ()
+    return tuple(float(nominal) * (1 + s * p.relative) for s in (-1, 1))
+
+
+def _check_reach(key: str, path: str, values: Sequence[Any]) -> None:
+    """Every value a sweep gives setting ``path`` lies within its :data:`BOUNDS`."""
+    for v in values:
+        if path in BOUNDS and not BOUNDS[path][0](v):
+            raise ScenarioError(key, f"reaches {v}, but {path}: {BOUNDS[path][1]}")
+
+
 def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
     """Resolve paths (``plant.*``), grids and structural variants."""
     if n < 1:
@@ -228,6 +293,13 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
             grids.append((path, tuple(float(v) for v in p.values)))
         else:
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
+    for path, p in draws:
+        if path in BOUNDS:  # all scalars
+            _check_reach(f"perturbation {p.path!r}", path, _reach(p, _get(scenario, path)))
+    for path, grid in grids:
+        _check_reach(f"perturbation {path!r}.values", path, grid)
+    for p in structural:
+        _check_reach(f"perturbation {p.path!r}.values", p.path, p.values)
     names = [d for d, _ in draws] + [g for g, _ in grids]
     dup = {x for x in names if names.count(x) > 1}
     if dup:
@@ -480,6 +552,9 @@ def sweep(
     plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
     require_int("first_index", first_index, 0)
+    require_int("key", key, 0)
+    if key >= 2**63:
+        raise ScenarioError("key", f"must be < 2**63, got {key}")
     require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
@@ -488,6 +563,8 @@ def sweep(
     lead = jax.process_index() == 0
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
+    # no chunk longer than a variant's runs: a padded chunk computes runs it drops
+    chunk_size = min(chunk_size, plan.runs_per_variant)
     chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
     mesh = Mesh(np.array(devices), ("runs",))
     sharding = NamedSharding(mesh, PartitionSpec("runs"))
@@ -529,6 +606,12 @@ def sweep(
         sc = scenario
         for path, value in variant:
             sc = _replace_static(sc, path, value)
+        if variant:  # a variant's sizes are checked when its loop is assembled
+            try:
+                eqx.filter_eval_shape(lambda s: build(s, checks=False), sc)
+            except ValueError as e:
+                settings = ", ".join(f"{p} = {v!r}" for p, v in variant)
+                raise ScenarioError(f"perturbation variant {settings}", str(e)) from None
         designs = _designs(sc, plan)
         for start in range(0, R, chunk_size):
             stop = min(R, start + chunk_size)
@@ -674,15 +757,18 @@ def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any
 
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ScenarioError(str(path), f"cannot read the file ({e.strerror})") from None
+        data = tomllib.loads(read_text(path))
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(str(path), f"malformed TOML ({e})") from None
     unknown = set(data) - {"perturbation", "sweep"}
     if unknown:
         raise ScenarioError(sorted(unknown)[0], "unknown section; known: [sweep], [[perturbation]]")
     settings = data.get("sweep", {})
+    if not isinstance(settings, dict):
+        raise ScenarioError("sweep", "must be a table ([sweep])")
+    tables = data.get("perturbation", [])
+    if not (isinstance(tables, list) and all(isinstance(t, dict) for t in tables)):
+        raise ScenarioError("perturbation", "must be tables ([[perturbation]])")
     lowest = {"n": 1, "seed": 0, "chunk_size": 1, "traces": 1}
     bad = set(settings) - set(lowest)
     if bad:
@@ -693,7 +779,7 @@ def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any
         require_int(f"sweep.{k}", v, lowest[k])
     fields = {f.name for f in dataclasses.fields(Perturbation)}
     perts = []
-    for i, table in enumerate(data.get("perturbation", [])):
+    for i, table in enumerate(tables):
         extra = set(table) - fields
         if extra:
             raise ScenarioError(

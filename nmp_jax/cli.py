@@ -114,6 +114,12 @@ def cmd_simulate(args) -> int:
 
     scenario = _load(args.config)
     out = Path(args.out)
+    if out.is_dir():
+        raise nj.ScenarioError(
+            "--out", f"{out} is a folder; name the file, e.g. {out / 'traj.npz'}"
+        )
+    if out.suffix != ".npz":
+        out = out.with_name(out.name + ".npz")  # what np.savez writes, so what we report
     out.parent.mkdir(parents=True, exist_ok=True)  # fail before the run, not after it
     result = nj.run(scenario, network_enabled=False if args.no_network else None)
     np.savez(out, **result.to_numpy())
@@ -204,6 +210,13 @@ def cmd_reproduce(args) -> int:
     print(
         f"wrote {out / 'fig2.png'}, {out / 'fig3.png'}, {out / 'fig_observers.png'}, {out / 'metrics.json'}"
     )
+    # the printed observer's runs may diverge (they do in the paper's example); Fig. 2's
+    # may not: the figures would show a diverged run
+    failed = [n for n in ("nominal", main_nn) if runs[n].status_name != "finished"]
+    if failed:
+        states = ", ".join(f"{n} ({runs[n].status_name})" for n in failed)
+        print(f"nmp-jax: Fig. 2's runs did not finish: {states}", file=sys.stderr)
+        return EXIT_NOT_FINISHED
     return 0
 
 
@@ -224,6 +237,13 @@ def _default_traces(K: int, most: int = 100) -> int:
     return max(d for d in range(1, most + 1) if K % d == 0)
 
 
+def _check_seed(seed: int) -> None:
+    import nmp_jax as nj
+
+    if not 0 <= seed < 2**63:
+        raise nj.ScenarioError("seed", f"must be an integer in [0, 2**63), got {seed}")
+
+
 def cmd_sweep(args) -> int:
     from nmp_jax import plots
     from nmp_jax._sweep import default_perturbations, load_sweep_file, sweep
@@ -236,6 +256,7 @@ def cmd_sweep(args) -> int:
         perturbations = default_perturbations(scenario)
     n = args.n if args.n is not None else settings.get("n", 1000)
     seed = args.seed if args.seed is not None else settings.get("seed", 0)
+    _check_seed(seed)
     chunk = args.chunk_size if args.chunk_size is not None else settings.get("chunk_size", 256)
     K = scenario.simulation.num_samples(scenario.sample_period)
     traces = settings.get("traces", _default_traces(K))
@@ -314,8 +335,7 @@ def cmd_tune(args) -> int:
     # checked before any work, so that a bad value costs nothing and writes nothing
     require_int("steps", args.steps, 1)
     require_int("patience", args.patience, 1, optional=True)
-    if not 0 <= args.seed < 2**63:
-        raise nj.ScenarioError("seed", f"must be an integer in [0, 2**63), got {args.seed}")
+    _check_seed(args.seed)
     if args.sweep and not args.batch:
         raise nj.ScenarioError("sweep", "gives the draws of a batch: set --batch >= 1")
     scenario = _load(args.config)
@@ -410,16 +430,23 @@ def cmd_tune(args) -> int:
     return 0
 
 
-def _int_at_least(minimum: int):
-    """An argparse ``type``: an integer ``>= minimum``."""
+#: the most threads or host devices the options take: far above any CPU, and below the
+#: counts at which XLA spends minutes setting devices up
+MAX_CPU_COUNT = 1024
+
+
+def _int_in(minimum: int, maximum: int):
+    """An argparse ``type``: an integer in ``[minimum, maximum]``."""
 
     def parse(text: str) -> int:
         try:
             n = int(text)
         except ValueError:
             n = minimum - 1
-        if n < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        if not minimum <= n <= maximum:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer in [{minimum}, {maximum}], got {text!r}"
+            )
         return n
 
     return parse
@@ -433,7 +460,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--cpu-threads",
-        type=_int_at_least(0),
+        type=_int_in(0, MAX_CPU_COUNT),
         default=None,
         metavar="N",
         help="threads of XLA:CPU's intra-op pool (PJRT_NPROC; 0: one per core, XLA's "
@@ -442,7 +469,7 @@ def make_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--host-devices",
-        type=_int_at_least(1),
+        type=_int_in(1, MAX_CPU_COUNT),
         default=None,
         metavar="N",
         help="CPU devices for JAX (jax_num_cpu_devices). Default: one per usable core for "

@@ -369,6 +369,11 @@ BAD_DICTS = [
     ("type-matrix", {"network": {"N0": "abc"}}, "network.N0", "matrix"),
     ("ragged-matrix", {"network": {"N0": [[1.0, 2.0], [3.0]]}}, "network.N0", "matrix"),
     ("matrix-given-vector", {"network": {"N0": [1.0, 2.0]}}, "network.N0", "2-D"),
+    # NumPy reads a bool as 0 or 1: a vector or matrix of them is refused as a scalar is
+    ("vector-of-bools", {"plant": {"initial_state": [True, False, False]}}, "plant.initial_state", "numbers"),
+    ("matrix-with-a-bool", {"network": {"N0": [[1.0, True]]}}, "network.N0", "numbers"),
+    # a denominator whose leading coefficient is tiny overflows the realisation
+    ("controller-overflows", {"controller": {"num": [-1.0, -1.0], "den": [1e-300, 2.6]}}, "controller", "not finite"),
     ("shape-K", {"observer": {"K": [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, "observer.K", "(6, 5)"),
     ("shape-K-nocomp", {"observer": {"K": [[1.0]]}, "compensator": NO_COMP}, "observer.K", "(3, 2)"),
     ("shape-Q", {"lyapunov": {"Q": np.eye(3).tolist()}}, "lyapunov.Q", "(6, 6)"),

@@ -127,6 +127,37 @@ CLI_BAD_ARGS = [
     ("cpu-threads-negative", ["--cpu-threads", "-1", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
     ("cpu-threads-text", ["--cpu-threads", "all", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
     ("host-devices-zero", ["--host-devices", "0", "sweep", "--config", "{cfg}", "--n", "2", "--out", "{tmp}/s"], "--host-devices"),
+    ("host-devices-huge", ["--host-devices", "100000", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--host-devices"),
+    ("cpu-threads-huge", ["--cpu-threads", "100000000000000000000", "simulate", "--config", "{cfg}", "--out", "{tmp}/r"], "--cpu-threads"),
+    ("sweep-seed-huge", ["sweep", "--config", "{cfg}", "--n", "2", "--seed", "100000000000000000000000", "--out", "{tmp}/s"], "seed:"),
+    ("sweep-seed-negative", ["sweep", "--config", "{cfg}", "--n", "2", "--seed", "-1", "--out", "{tmp}/s"], "seed:"),
+    ("simulate-out-folder", ["simulate", "--config", "{cfg}", "--out", "{tmp}"], "--out: "),
+]  # fmt: skip
+
+#: (id, sweep file, what the one-line message names): wrong types and values in a sweep
+#: file, and draws that reach values the scenario itself refuses
+CLI_BAD_SWEEPS = [
+    ("low-a-list", "[[perturbation]]\npath = 'plant.z1_z1'\nlow = [0.1]\nhigh = [1.0]\n", "perturbation 'plant.z1_z1'.low: must be a number"),
+    ("perturbation-not-tables", "perturbation = 1\n", "perturbation: must be tables"),
+    ("sweep-not-a-table", "sweep = 5\n", "sweep: must be a table"),
+    ("path-not-a-string", "[[perturbation]]\npath = 1\nrelative = 0.1\n", "perturbation.path: must be a string"),
+    ("grid-of-lists", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = [[1.0]]\n", ".values: must be a number"),
+    ("grid-of-text", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = ['a']\n", ".values: must be a number"),
+    ("grid-not-a-list", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = 1.0\n", ".values: must be a list"),
+    ("grid-nan", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = [nan]\n", ".values: must be finite"),
+    ("mean-text", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'normal'\nstd = 0.1\nmean = 'x'\n", ".mean: must be a number"),
+    ("std-nan", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'normal'\nstd = nan\n", ".std: must be finite"),
+    ("relative-inf", "[[perturbation]]\npath = 'plant.z1_z1'\nrelative = inf\n", ".relative: must be finite"),
+    ("low-bool", "[[perturbation]]\npath = 'plant.z1_z1'\nlow = false\nhigh = true\n", ".low: must be a number"),
+    ("hidden-text", "[[perturbation]]\npath = 'network.hidden'\nkind = 'structural'\nvalues = ['a']\n", ".values: must be an integer"),
+    ("hidden-zero", "[[perturbation]]\npath = 'network.hidden'\nkind = 'structural'\nvalues = [0]\n", ".values: must be an integer >= 1"),
+    ("enabled-text", "[[perturbation]]\npath = 'compensator.enabled'\nkind = 'structural'\nvalues = ['no']\n", ".values: must be true or false"),
+    ("window-below-order", "[[perturbation]]\npath = 'network.window'\nkind = 'structural'\nvalues = [1]\n", "variant network.window = 1: `window`"),
+    ("F-negative", "[[perturbation]]\npath = 'network.F'\nlow = -10.0\nhigh = -1.0\n", "reaches -10.0, but network.F: adaptation gain must be > 0"),
+    ("F-relative-past-zero", "[[perturbation]]\npath = 'network.F'\nrelative = 1.5\n", "reaches -5.0"),
+    ("speed-negative", "[[perturbation]]\npath = 'observer.speed'\nlow = -1.0\nhigh = 0.5\n", "observer.speed: must be > 0"),
+    ("k-grid-negative", "[[perturbation]]\npath = 'network.k'\nkind = 'grid'\nvalues = [0.0, -0.1]\n", "reaches -0.1"),
+    ("seed-negative", "[[perturbation]]\npath = 'network.init_seed'\nlow = -5\nhigh = -1\n", "network.init_seed: must lie in [0, 2**31)"),
 ]  # fmt: skip
 
 
@@ -150,6 +181,22 @@ def test_cli_rejects_bad_arguments_in_one_line(name, argv, names, tmp_path, caps
     assert line.startswith("nmp-jax") and "error: " in line and names in line, line
     # rejected before any work: nothing written
     assert not (tmp_path / "t").exists() or not any((tmp_path / "t").iterdir())
+
+
+@pytest.mark.parametrize("name,text,names", CLI_BAD_SWEEPS, ids=[c[0] for c in CLI_BAD_SWEEPS])
+def test_cli_rejects_bad_sweep_files_in_one_line(name, text, names, tmp_path, capsys):
+    cfg, sweep_file = tmp_path / "short.toml", tmp_path / "sweep.toml"
+    cfg.write_text(to_toml(SHORT))
+    sweep_file.write_text(text)
+    argv = ["sweep", "--config", str(cfg), "--sweep", str(sweep_file), "--n", "2",
+            "--no-progress", "--out", str(tmp_path / "s")]  # fmt: skip
+    rc, err = _cli(argv, capsys)
+    assert rc == 2
+    line = _one_clean_line(err)
+    assert line.startswith("nmp-jax: error: ") and names in line, line
+    assert not (tmp_path / "s" / "chunks").exists() or not any(
+        (tmp_path / "s" / "chunks").iterdir()
+    )
 
 
 def test_cli_unexpected_error_is_one_line_unless_asked(monkeypatch, tmp_path, capsys):
@@ -210,6 +257,16 @@ def test_cli_reproduce_writes_the_figures_and_metrics(tmp_path, capsys):
     }  # fmt: skip
     assert set(summary["adaptation_passivity"]) == {"known_input", "printed"}
     assert "RMS |y_ref - y|" in capsys.readouterr().out
+    # Fig. 2's runs diverging (an unstable internal dynamics) is exit status 3, with the
+    # figures and metrics still written; the printed observer's divergence above is not
+    cfg.write_text(
+        to_toml({"simulation": {"t1": 2.0}, "network": {"hidden": 4}, "plant": {"z1_z1": 8.0}})
+    )
+    bad = tmp_path / "diverged"
+    assert cli.main(["reproduce", "--config", str(cfg), "--out", str(bad)]) == cli.EXIT_NOT_FINISHED
+    summary = json.loads((bad / "metrics.json").read_text())
+    assert summary["runs"]["nn_known_input"]["status"] == "diverged"
+    assert "Fig. 2's runs did not finish: nominal (diverged)" in capsys.readouterr().err
 
 
 def test_cli_tune_writes_history_tuned_toml_and_plots(tmp_path, capsys):
@@ -730,6 +787,7 @@ def test_readme_reliability_figures():
     figures = {
         "bad scenarios": len(CLI_BAD) + len(MALFORMED_TOML),
         "bad arguments": len(CLI_BAD_ARGS),
+        "bad sweep files": len(CLI_BAD_SWEEPS),
         "fuzzed files": sum(FUZZ_EXAMPLES.values()),
         "property-test cases": sum(PROPERTY_EXAMPLES.values()),
         "sweep runs": FAULT_RUNS,
