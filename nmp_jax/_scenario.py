@@ -431,11 +431,24 @@ BOUNDS: dict[str, tuple[Callable[[Any], bool], str]] = {
 }
 
 
-def _check_bounds(key: str, value: Any) -> None:
-    """Raise :class:`ScenarioError` naming ``key`` if ``value`` lies outside its
-    :data:`BOUNDS` (a setting without bounds passes)."""
-    if key in BOUNDS and not BOUNDS[key][0](value):
-        raise ScenarioError(key, f"{BOUNDS[key][1]}, got {value}")
+def out_of_bounds(path: str, value: Any) -> tuple[Any, str] | None:
+    """The first entry of ``value`` outside the :data:`BOUNDS` of setting ``path`` and
+    what they say, or ``None`` (within them, no bounds, or traced)."""
+    if path not in BOUNDS or isinstance(value, jax.core.Tracer):
+        return None
+    test, what = BOUNDS[path]
+    for x in np.ravel(np.asarray(value)):
+        if not test(x.item()):
+            return x.item(), what
+    return None
+
+
+def require_seed(key: str, value: Any) -> None:
+    """Raise :class:`ScenarioError` naming ``key`` unless ``value`` is an integer in
+    ``[0, 2**63)``, the seeds ``jax.random.PRNGKey`` takes."""
+    require_int(key, value, 0)
+    if value >= 2**63:
+        raise ScenarioError(key, f"must be an integer in [0, 2**63), got {value}")
 
 
 def _typed(key: str, kind: str, v: Any) -> Any:
@@ -530,7 +543,8 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     sim, cmd, pl, md, ct, net, obs, lya, cmp, dist, flt = (v[s] for s in SCHEMA)
     for section, table in v.items():
         for k, x in table.items():
-            _check_bounds(f"{section}.{k}", x)
+            if bad := out_of_bounds(f"{section}.{k}", x):
+                raise ScenarioError(f"{section}.{k}", f"{bad[1]}, got {bad[0]}")
 
     # -- simulation
     for k in ("t1", "sample_period", "rtol", "atol", "divergence_bound"):

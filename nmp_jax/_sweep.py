@@ -35,8 +35,10 @@ from ._scenario import (
     ScenarioError,
     build,
     design_of,
+    out_of_bounds,
     read_text,
     require_int,
+    require_seed,
     scenario_to_toml,
     touches_design,
 )
@@ -99,9 +101,10 @@ class Perturbation:
         key = f"perturbation {self.path!r}"
         for name in ("low", "high", "relative", "mean", "std"):
             value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, _finite_number(f"{key}.{name}", value))
-        if self.std is not None and self.std < 0:
+            if value is not None:  # an array for a setting that is one
+                _finite_number(f"{key}.{name}", value, scalar=False)
+        std = self.std
+        if std is not None and not isinstance(std, jax.core.Tracer) and np.any(np.less(std, 0)):
             raise ScenarioError(f"{key}.std", f"must be >= 0, got {self.std}")
         if self.kind not in KINDS:
             raise ScenarioError(key, f"kind must be one of {KINDS}, got {self.kind!r}")
@@ -232,26 +235,28 @@ class SweepPlan:
         return tuple(p for p, _ in self.draws) + tuple(p for p, _ in self.grids)
 
 
-def _finite_number(key: str, value: Any) -> Any:
-    """``value`` unchanged if it is one finite real number (a bool is not), else a
-    :class:`ScenarioError` naming ``key``. A traced value is taken as it is."""
+def _finite_number(key: str, value: Any, *, scalar: bool = True) -> Any:
+    """``value`` unchanged if it is a finite real number (a bool is not; with ``scalar``
+    false, a NumPy or JAX array of them, but not a list: a perturbation is hashed), else
+    a :class:`ScenarioError` naming ``key``. A traced value is taken as it is."""
     if isinstance(value, jax.core.Tracer):
         return value
-    a = np.asarray(value) if not isinstance(value, str | bool) else None
-    if a is None or a.ndim != 0 or a.dtype.kind not in "iuf":
+    a = None if isinstance(value, str | bool | list | tuple) else np.asarray(value)
+    if a is None or (scalar and a.ndim != 0) or a.dtype.kind not in "iuf":
         raise ScenarioError(key, f"must be a number, got {value!r}")
-    if not np.isfinite(a):
+    if not np.all(np.isfinite(a)):
         raise ScenarioError(key, f"must be finite, got {value!r}")
     return value
 
 
 def _check_structural(key: str, path: str, value: Any) -> None:
-    """The value of a structural variant is of the kind its setting takes."""
+    """The value of a structural variant is of the kind its setting takes (its bounds
+    are checked by :func:`make_plan`)."""
     if path in ("network.hidden", "network.window"):
-        require_int(key, value, 1)
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise ScenarioError(key, f"must be an integer, got {value!r}")
     elif path == "network.delay":
-        if _finite_number(key, value) <= 0:
-            raise ScenarioError(key, f"must be > 0, got {value!r}")
+        _finite_number(key, value)
     elif path == "compensator.enabled":
         if not isinstance(value, bool):
             raise ScenarioError(key, f"must be true or false, got {value!r}")
@@ -274,8 +279,8 @@ def _reach(p: Perturbation, nominal: Any) -> tuple:
 def _check_reach(key: str, path: str, values: Sequence[Any]) -> None:
     """Every value a sweep gives setting ``path`` lies within its :data:`BOUNDS`."""
     for v in values:
-        if path in BOUNDS and not BOUNDS[path][0](v):
-            raise ScenarioError(key, f"reaches {v}, but {path}: {BOUNDS[path][1]}")
+        if bad := out_of_bounds(path, v):
+            raise ScenarioError(key, f"reaches {bad[0]}, but {path}: {bad[1]}")
 
 
 def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
@@ -521,7 +526,8 @@ def sweep(
     key
         Seed of the draws.
     chunk_size
-        Runs per ``vmap`` chunk (rounded up to a multiple of the device count).
+        Runs per ``vmap`` chunk (rounded up to a multiple of the device count); a chunk
+        holds at most a variant's runs, rounded up the same way.
     out
         Folder for the chunk files (``chunks/``), ``runs.npz`` and ``summary.json``.
         Every finished chunk is written as it completes; with ``resume`` a rerun with
@@ -552,9 +558,7 @@ def sweep(
     plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
     require_int("first_index", first_index, 0)
-    require_int("key", key, 0)
-    if key >= 2**63:
-        raise ScenarioError("key", f"must be < 2**63, got {key}")
+    require_seed("key", key)
     require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:
         raise ScenarioError("first_index", "cannot offset the draws of a grid sweep")
@@ -563,9 +567,11 @@ def sweep(
     lead = jax.process_index() == 0
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
-    # no chunk longer than a variant's runs: a padded chunk computes runs it drops
-    chunk_size = min(chunk_size, plan.runs_per_variant)
     chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
+    asked = chunk_size  # the fingerprint's, as before the cap: such a folder still resumes
+    # no chunk longer than a variant's runs (to a multiple of the devices): padding
+    # computes runs that are dropped
+    chunk_size = min(chunk_size, max(nd, int(math.ceil(plan.runs_per_variant / nd)) * nd))
     mesh = Mesh(np.array(devices), ("runs",))
     sharding = NamedSharding(mesh, PartitionSpec("runs"))
     base_key = jax.random.PRNGKey(key)
@@ -574,7 +580,7 @@ def sweep(
         out = Path(out)
         chunk_dir = out / "chunks"
         chunk_dir.mkdir(parents=True, exist_ok=True)
-        fp = _fingerprint(scenario, perturbations, n, (key, first_index), chunk_size, traces)
+        fp = _fingerprint(scenario, perturbations, n, (key, first_index), asked, traces)
         manifest = out / "sweep.json"
         if manifest.exists() and resume:
             old = json.loads(manifest.read_text())
@@ -588,9 +594,7 @@ def sweep(
                 f.unlink()
         if lead:
             manifest.write_text(
-                json.dumps(
-                    {"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": chunk_size}
-                )
+                json.dumps({"fingerprint": fp, "total_runs": plan.total_runs, "chunk_size": asked})
             )
 
     bar = None

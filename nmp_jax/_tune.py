@@ -29,7 +29,15 @@ import optax
 
 from ._closed_loop import Design
 from ._fields import finite_or_none, strongly_typed
-from ._scenario import Scenario, ScenarioError, build, design_of, require_int, touches_design
+from ._scenario import (
+    Scenario,
+    ScenarioError,
+    build,
+    design_of,
+    require_int,
+    require_seed,
+    touches_design,
+)
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
 
@@ -425,9 +433,7 @@ class Objective(eqx.Module):
 
     def __check_init__(self):
         require_int("batch", self.batch, 0)
-        require_int("key", self.key, 0)
-        if self.key >= 2**63:
-            raise ScenarioError("key", f"must be < 2**63, got {self.key!r}")
+        require_seed("key", self.key)
         if not isinstance(self.weights, LossWeights):
             raise ScenarioError(
                 "weights", f"must be a LossWeights, got {type(self.weights).__name__}"

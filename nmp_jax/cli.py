@@ -3,7 +3,8 @@
 Errors in the input (and unreadable or unwritable paths) are printed as one line naming
 the key or path, with exit status 2; an unexpected error is one line with exit status 1
 (``NMP_JAX_TRACEBACK=1`` shows its traceback). Never a traceback by default. A
-``simulate`` run that diverges writes its arrays and exits with status 3.
+``simulate`` run that diverges writes its arrays and exits with status 3, and so does
+``reproduce`` when a run of Fig. 2 (the nominal loop, the NN loop) does not finish.
 """
 
 from __future__ import annotations
@@ -114,12 +115,12 @@ def cmd_simulate(args) -> int:
 
     scenario = _load(args.config)
     out = Path(args.out)
+    if out.suffix != ".npz" and not out.is_dir():
+        out = out.with_name(out.name + ".npz")  # what np.savez writes, so what we report
     if out.is_dir():
         raise nj.ScenarioError(
             "--out", f"{out} is a folder; name the file, e.g. {out / 'traj.npz'}"
         )
-    if out.suffix != ".npz":
-        out = out.with_name(out.name + ".npz")  # what np.savez writes, so what we report
     out.parent.mkdir(parents=True, exist_ok=True)  # fail before the run, not after it
     result = nj.run(scenario, network_enabled=False if args.no_network else None)
     np.savez(out, **result.to_numpy())
@@ -237,15 +238,9 @@ def _default_traces(K: int, most: int = 100) -> int:
     return max(d for d in range(1, most + 1) if K % d == 0)
 
 
-def _check_seed(seed: int) -> None:
-    import nmp_jax as nj
-
-    if not 0 <= seed < 2**63:
-        raise nj.ScenarioError("seed", f"must be an integer in [0, 2**63), got {seed}")
-
-
 def cmd_sweep(args) -> int:
     from nmp_jax import plots
+    from nmp_jax._scenario import require_seed
     from nmp_jax._sweep import default_perturbations, load_sweep_file, sweep
 
     scenario = _load(args.config)
@@ -256,7 +251,7 @@ def cmd_sweep(args) -> int:
         perturbations = default_perturbations(scenario)
     n = args.n if args.n is not None else settings.get("n", 1000)
     seed = args.seed if args.seed is not None else settings.get("seed", 0)
-    _check_seed(seed)
+    require_seed("seed", seed)
     chunk = args.chunk_size if args.chunk_size is not None else settings.get("chunk_size", 256)
     K = scenario.simulation.num_samples(scenario.sample_period)
     traces = settings.get("traces", _default_traces(K))
@@ -314,7 +309,7 @@ def cmd_tune(args) -> int:
     import nmp_jax as nj
     from nmp_jax import plots
     from nmp_jax._fields import finite_or_none
-    from nmp_jax._scenario import require_int
+    from nmp_jax._scenario import require_int, require_seed
     from nmp_jax._sweep import default_perturbations, load_sweep_file
     from nmp_jax._tune import (
         ALIASES,
@@ -335,7 +330,7 @@ def cmd_tune(args) -> int:
     # checked before any work, so that a bad value costs nothing and writes nothing
     require_int("steps", args.steps, 1)
     require_int("patience", args.patience, 1, optional=True)
-    _check_seed(args.seed)
+    require_seed("seed", args.seed)
     if args.sweep and not args.batch:
         raise nj.ScenarioError("sweep", "gives the draws of a batch: set --batch >= 1")
     scenario = _load(args.config)

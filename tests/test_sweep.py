@@ -431,3 +431,24 @@ def test_the_noise_seed_is_the_sweeps_own():
     assert e.value.key == "disturbance.noise_seed"
     plan = nj._sweep.make_plan(sc, [Perturbation("disturbance.*", relative=0.1)], 2)
     assert plan.draws and "disturbance.noise_seed" not in plan.param_names
+
+
+def test_perturbations_of_array_and_traced_numbers_are_still_taken():
+    # the checks a perturbation makes of its numbers (review of session 18) must not
+    # refuse what worked before them: an array mean for a vector setting, a JAX number
+    # for a bound while the plan is made inside a trace, a traced std under `jit`
+    from nmp_jax._sweep import make_plan, perturbed
+
+    sc = nj.Scenario()
+    vector = Perturbation("model.g0", "normal", mean=np.array([0.3]), std=0.1)
+    plan = make_plan(sc, [vector], 2)
+    g0, _ = perturbed(sc, plan, jax.numpy.asarray(0), jax.random.PRNGKey(0))
+    assert g0.model.g0.shape == (1,) and 0.3 - 0.5 < float(g0.model.g0[0]) < 0.3 + 0.5
+    bound = Perturbation("command.period", "uniform", low=jax.numpy.asarray(1.0), high=2.0)
+    jax.make_jaxpr(lambda x: (make_plan(sc, [bound], 2), x)[1])(0.0)
+    std = jax.jit(lambda s: Perturbation("network.F", "normal", std=s).std * 2)(0.1)
+    np.testing.assert_allclose(std, 0.2)
+    # and the checks still refuse a bound below the setting's, given as a JAX number
+    low = Perturbation("command.period", "uniform", low=jax.numpy.asarray(-1.0), high=2.0)
+    with pytest.raises(nj.ScenarioError, match="reaches -1.0, but command.period: must be > 0"):
+        make_plan(sc, [low], 2)
