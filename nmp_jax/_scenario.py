@@ -488,10 +488,10 @@ def _typed(key: str, kind: str, v: Any) -> Any:
 
 
 def _holds_bool(v: Any) -> bool:
-    """Whether a (nested) list holds a bool, which NumPy would take as 0 or 1."""
+    """Whether a (nested) list or an array holds a bool, which NumPy would take as 0 or 1."""
     if isinstance(v, list | tuple):
         return any(_holds_bool(x) for x in v)
-    return isinstance(v, bool | np.bool_)
+    return isinstance(v, bool | np.bool_) or np.asarray(v).dtype == bool
 
 
 def _require(key: str, ok: bool, message: str) -> None:

@@ -118,7 +118,9 @@ class Perturbation:
         if self.kind == "normal" and self.std is None and self.relative is None:
             raise ScenarioError(key, "normal needs std, or relative")
         if self.kind in ("grid", "structural"):
-            if isinstance(self.values, str) or not isinstance(self.values, Sequence | np.ndarray):
+            if isinstance(self.values, str) or not isinstance(
+                self.values, Sequence | np.ndarray | jax.Array
+            ):
                 raise ScenarioError(f"{key}.values", f"must be a list, got {self.values!r}")
             if not len(self.values):
                 raise ScenarioError(key, f"{self.kind} needs a non-empty list of values")

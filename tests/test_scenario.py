@@ -279,3 +279,14 @@ def test_assemble_defaults_to_the_scenarios_observer():
     # eager design against build's compiled one: the pole placement agrees to ~1e-10
     np.testing.assert_allclose(own.observer.K, loop.observer.K, rtol=1e-8, atol=1e-10)
     np.testing.assert_allclose(own.P, loop.P, rtol=1e-8, atol=1e-10)
+
+
+def test_bools_are_refused_in_arrays_as_in_scalars():
+    # NumPy takes a bool for 0 or 1; the loader refuses them in lists and arrays alike
+    for value in ([True, False, False], np.array([True, False, False])):
+        with pytest.raises(
+            nj.ScenarioError, match="plant.initial_state: must be a vector of numbers"
+        ):
+            nj.scenario_from_dict({"plant": {"initial_state": value}})
+    s = nj.scenario_from_dict({"plant": {"initial_state": np.array([1.0, 0.0, 0.0])}})
+    np.testing.assert_array_equal(s.plant_x0, [1.0, 0.0, 0.0])

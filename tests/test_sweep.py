@@ -448,6 +448,10 @@ def test_perturbations_of_array_and_traced_numbers_are_still_taken():
     jax.make_jaxpr(lambda x: (make_plan(sc, [bound], 2), x)[1])(0.0)
     std = jax.jit(lambda s: Perturbation("network.F", "normal", std=s).std * 2)(0.1)
     np.testing.assert_allclose(std, 0.2)
+    grid = Perturbation("network.F", "grid", values=jax.numpy.linspace(5.0, 20.0, 4))
+    ((path, values),) = make_plan(sc, [grid], 1).grids
+    assert path == "network.F"
+    np.testing.assert_allclose(values, np.linspace(5.0, 20.0, 4), rtol=1e-15)
     # and the checks still refuse a bound below the setting's, given as a JAX number
     low = Perturbation("command.period", "uniform", low=jax.numpy.asarray(-1.0), high=2.0)
     with pytest.raises(nj.ScenarioError, match="reaches -1.0, but command.period: must be > 0"):
