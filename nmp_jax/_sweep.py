@@ -128,8 +128,8 @@ class Perturbation:
         if self.kind == "structural" and self.path not in STRUCTURAL:
             raise ScenarioError(key, f"structural paths are {STRUCTURAL}")
         if self.kind == "grid":
-            values = tuple(_finite_number(f"{key}.values", v) for v in self.values)
-            object.__setattr__(self, "values", values)
+            for v in self.values:
+                _finite_number(f"{key}.values", v)
         if self.kind == "structural":
             for v in self.values:
                 _check_structural(f"{key}.values", self.path, v)
@@ -237,18 +237,17 @@ class SweepPlan:
         return tuple(p for p, _ in self.draws) + tuple(p for p, _ in self.grids)
 
 
-def _finite_number(key: str, value: Any, *, scalar: bool = True) -> Any:
-    """``value`` unchanged if it is a finite real number (a bool is not; with ``scalar``
-    false, a NumPy or JAX array of them, but not a list: a perturbation is hashed), else
-    a :class:`ScenarioError` naming ``key``. A traced value is taken as it is."""
+def _finite_number(key: str, value: Any, *, scalar: bool = True) -> None:
+    """Raise :class:`ScenarioError` naming ``key`` unless ``value`` is a finite real
+    number (a bool is not; with ``scalar`` false, a NumPy or JAX array of them, but not a
+    list: a perturbation is hashed). A traced value passes."""
     if isinstance(value, jax.core.Tracer):
-        return value
+        return
     a = None if isinstance(value, str | bool | list | tuple) else np.asarray(value)
     if a is None or (scalar and a.ndim != 0) or a.dtype.kind not in "iuf":
         raise ScenarioError(key, f"must be a number, got {value!r}")
     if not np.all(np.isfinite(a)):
         raise ScenarioError(key, f"must be finite, got {value!r}")
-    return value
 
 
 def _check_structural(key: str, path: str, value: Any) -> None:
