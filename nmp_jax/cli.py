@@ -422,7 +422,9 @@ def cmd_tune(args) -> int:
     print(
         f"wrote {out / 'history.json'}, {out / 'tuned.toml'}, {out / 'report.json'}, {out / 'loss.png'}, {out / 'responses.png'}"
     )
-    return 0
+    # as `simulate`: the tuned scenario is the product, so its run not finishing is exit 3
+    # (stderr has said so); the default's not finishing is what tuning may have mended
+    return 0 if after.status_name == "finished" else EXIT_NOT_FINISHED
 
 
 #: the most threads or host devices the options take: far above any CPU, and below the

@@ -341,6 +341,27 @@ def test_cli_tune_reports_a_nominal_run_that_did_not_finish(capsys):
         )
 
 
+def test_cli_tune_exits_3_when_the_tuned_run_does_not_finish(tmp_path, capsys):
+    # the same finite escape end to end: every output is still written, the report says
+    # both runs diverged, and the exit status is 3, as for `simulate`
+    cfg, out = tmp_path / "escape.toml", tmp_path / "tune"
+    cfg.write_text(
+        to_toml(
+            {"simulation": {"t1": 2.0}, "network": {"hidden": 4}, "command": {"amplitude": 30.0}}
+        )
+    )
+    argv = ["tune", "--config", str(cfg), "--params", "k", "--steps", "1",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == cli.EXIT_NOT_FINISHED
+    report = json.loads((out / "report.json").read_text())
+    assert report["nominal_scenario_status"] == {"default": "diverged", "tuned": "diverged"}
+    assert np.isfinite(report["final_loss"]) and report["steps"] == 1
+    r = nj.run(nj.load_scenario(out / "tuned.toml"))
+    assert r.status_name == "diverged" and 0 < float(r.t_diverged) < 2.0
+    err = capsys.readouterr().err
+    assert "the tuned scenario's nominal run did not finish (diverged)" in err
+
+
 def test_cli_tune_modes_are_the_librarys():
     sub = next(a for a in cli.make_parser()._actions if isinstance(a, argparse._SubParsersAction))
     (mode,) = [a for a in sub.choices["tune"]._actions if a.dest == "mode"]
