@@ -4,7 +4,8 @@ Errors in the input (and unreadable or unwritable paths) are printed as one line
 the key or path, with exit status 2; an unexpected error is one line with exit status 1
 (``NMP_JAX_TRACEBACK=1`` shows its traceback). Never a traceback by default. A
 ``simulate`` run that diverges writes its arrays and exits with status 3, and so does
-``reproduce`` when a run of Fig. 2 (the nominal loop, the NN loop) does not finish.
+``reproduce`` when a run of Fig. 2 (the nominal loop, the NN loop) does not finish, and
+``tune`` when the tuned scenario's nominal run does not.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-#: exit status of ``simulate`` when the run diverged or its solver failed
+#: exit status when the run the command is for diverged or its solver failed
 EXIT_NOT_FINISHED = 3
 
 
