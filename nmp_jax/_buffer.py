@@ -15,6 +15,13 @@ class RingBuffer(eqx.Module):
     the history before ``t = 0`` is zero. Pure: :meth:`push` returns a new buffer.
     Under ``vmap`` the ``head`` is shared across the batch (all runs sample together),
     so reads and writes stay unbatched gathers.
+
+    Parameters
+    ----------
+    values
+        The samples, shape ``(length, channels)``.
+    head
+        The row of the newest sample (a scalar integer).
     """
 
     values: Array

@@ -29,7 +29,23 @@ from ._sharding import auto_axes_when_explicit
 
 
 class LoopState(eqx.Module):
-    """The continuous part of the augmented state."""
+    """The continuous part of the augmented state.
+
+    Parameters
+    ----------
+    plant
+        The plant's state ``[xi; z0]`` (1).
+    controller
+        The controller's state ``xc`` (3).
+    reference
+        The reference model's state ``x_l`` (6).
+    E_hat
+        The error observer's state (21).
+    compensator
+        The compensator's state ``x_dc`` (24); empty without it.
+    M, N
+        The network's weights (16), adapted by (22).
+    """
 
     plant: Array
     controller: Array
@@ -48,20 +64,48 @@ class Held(NamedTuple):
 
 
 class Signals(NamedTuple):
-    """Every signal of the loop at one instant (not states: functions of them)."""
+    """Every signal of the loop at one instant (not states: functions of them).
+
+    Parameters
+    ----------
+    yc
+        The command.
+    y
+        The true plant output.
+    y_meas
+        What the controller measures, ``y`` plus the noise.
+    y_ref
+        The reference model's output (6).
+    u_ec
+        The linear controller's output (3).
+    u_nn
+        The network's output (16).
+    u_dc
+        The compensator's output (24); zero without it.
+    u
+        The controller's output, ``u_ec - u_NN - u_dc`` ((12), (23)).
+    u_plant
+        What the plant receives (disturbed, saturated).
+    z
+        The measured error (20), ``[y_l - y; x_cl - xc]``.
+    z_obs
+        What the observer measures: ``z``, or ``[z; x_dc]`` with the compensator.
+    E
+        The true error (18) (or ``E_a`` of (26)), for reporting only.
+    """
 
     yc: Array
-    y: Array  # the true plant output
-    y_meas: Array  # what the controller measures (y + noise)
+    y: Array
+    y_meas: Array
     y_ref: Array
     u_ec: Array
     u_nn: Array
     u_dc: Array
-    u: Array  # the controller's output, u_ec - u_NN - u_dc
-    u_plant: Array  # what the plant receives (disturbed, saturated)
-    z: Array  # (20): [y_l - y; x_cl - xc]
-    z_obs: Array  # what the observer measures: z, or [z; x_dc] with the compensator
-    E: Array  # (18) (or E_a of (26)): the true error, for reporting only
+    u: Array
+    u_plant: Array
+    z: Array
+    z_obs: Array
+    E: Array
 
 
 class LinearPart(NamedTuple):
@@ -89,6 +133,17 @@ class Design(eqx.Module):
     horizon: :func:`assemble` takes it as ``design``, and the sweeps and the tuning
     objective compute it once, outside their batched programs, when no perturbed or
     tuned setting feeds it.
+
+    Parameters
+    ----------
+    reference
+        The reference model (4)-(6).
+    observer
+        The error observer (21), with its gain.
+    compensator
+        The Section 4 compensator (24), or ``None``.
+    Q, P
+        The Lyapunov equation's right-hand side and its solution ``P`` of (22).
     """
 
     reference: ReferenceModel
@@ -128,6 +183,41 @@ class ClosedLoop(eqx.Module):
 
     Build it with :func:`assemble` (or from a scenario with ``build``); the fields are
     the parts and the design results (``P``, the observer gain, ``L``).
+
+    Parameters
+    ----------
+    plant
+        The true plant (1).
+    model
+        The design model (2).
+    controller
+        The linear controller (3).
+    reference
+        The reference model (4)-(6) and the error dynamics' matrices (19)-(20).
+    command
+        ``yc(t)``.
+    observer
+        The error observer (21), designed.
+    network
+        The adaptive element (16), (22).
+    compensator
+        The Section 4 compensator (24), or ``None``.
+    Q, P
+        The Lyapunov equation ``A^T P + P A = -Q`` of (22), solved.
+    plant_x0
+        The plant's initial state.
+    M0, N0
+        The initial weights, shapes ``(n2 + 1,)`` and ``(n_eta, n2)``.
+    disturbance
+        Measurement noise, input disturbance, saturation, plant fault.
+    sample_period
+        ``Ts``.
+    delay_steps
+        ``d / Ts``.
+    window
+        ``n1`` of (15).
+    network_enabled
+        ``False``: ``u_NN = 0`` and frozen weights.
     """
 
     plant: AbstractPlant

@@ -16,6 +16,13 @@ class Compensator(eqx.Module):
 
     ``u_dc`` enters the plant as ``u = u_ec - u_NN - u_dc``: in the error dynamics it
     sits in the same channel as ``u_NN``, which is the reading under which (26) holds.
+
+    Parameters
+    ----------
+    A_dc, B_dc
+        The compensator's state matrix and its input matrix from ``z``.
+    c_dc, d_dc
+        Its output row and direct term, ``u_dc = c_dc^T x_dc + d_dc z``.
     """
 
     A_dc: Array

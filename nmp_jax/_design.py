@@ -84,6 +84,13 @@ class LinearController(eqx.Module):
     """Linear controller (3)::
 
     xc' = Ac xc + bc (yc - y),   u_ec = cc^T xc + dc (yc - y)
+
+    Parameters
+    ----------
+    Ac, bc
+        The state matrix and the input vector from the tracking error ``yc - y``.
+    cc, dc
+        The output row and the direct term of ``u_ec``.
     """
 
     Ac: Array
@@ -128,6 +135,21 @@ class ReferenceModel(eqx.Module):
 
     State ``x_l = [xi_l; z_l; x_cl]``. Also carries the matrices of the error dynamics
     (19)-(20): ``bbar = [bm; 0; 0]``, ``B = [0; I; 0]``, ``Cbar``.
+
+    Parameters
+    ----------
+    Abar
+        The closed-loop matrix (4) of the design model under the controller.
+    br
+        The input vector from ``yc``.
+    cy
+        The output row: ``y_l = cy^T x_l``.
+    bbar
+        ``[bm; 0; 0]``, the direction ``u_NN`` enters the error dynamics (19).
+    B
+        ``[0; I; 0]``, the direction ``Delta2`` enters (19).
+    Cbar
+        The measured error's matrix (20), ``z = Cbar E``.
     """
 
     Abar: Array

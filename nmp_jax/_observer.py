@@ -19,6 +19,19 @@ class ErrorObserver(eqx.Module):
 
     ``A`` is ``Abar`` (19), or ``L`` (26) when the Section 4 compensator is on; then
     ``C`` also reads the compensator's own state, which the controller knows.
+
+    Parameters
+    ----------
+    A
+        ``Abar`` (19), or ``L`` (26) with the compensator.
+    C
+        The measurement matrix, ``z = C E``.
+    K
+        The observer gain.
+    bbar
+        The direction ``u_NN`` enters the error dynamics.
+    variant
+        ``"known_input"`` or ``"printed"`` (21).
     """
 
     A: Array

@@ -21,6 +21,13 @@ class AbstractPlant(eqx.Module):
     Subclasses give :meth:`internal` (``f``) and :meth:`h`; the chain of integrators
     and the output are fixed by the normal form. The first ``m - r`` entries of ``z0``
     are the modelled internal states ``z1`` of Assumption 1, the rest are ``z2``.
+
+    Parameters
+    ----------
+    relative_degree
+        ``r``: the length of the chain of integrators ``xi`` (a subclass's static field).
+    order
+        ``n``: the plant's order, ``r`` plus the internal states ``z0``.
     """
 
     relative_degree: eqx.AbstractVar[int]
@@ -60,6 +67,17 @@ class CDC2002Plant(AbstractPlant):
     Field names read "row_term": ``z1_xi`` is the coefficient of ``xi`` in ``z1'``.
     Defaults are the paper's numbers; the powers of ``xi`` default to 1 (the stray
     digits in the extracted text are read as figure tick labels, the paper's Section 5).
+
+    Parameters
+    ----------
+    xi_xi, xi_z1, xi_z2, xi_u
+        The coefficients of ``xi``, ``z1``, ``z2`` and ``u`` in ``xi'``.
+    z1_z1, z1_z1z2sq, z1_xi
+        The coefficients of ``z1``, ``z1 z2^2`` and ``xi^xi_power_z1`` in ``z1'``.
+    z2_z2, z2_z1, z2_xi
+        The coefficients of ``z2``, ``z1`` and ``xi^xi_power_z2`` in ``z2'``.
+    xi_power_z1, xi_power_z2
+        The integer powers of ``xi`` in ``z1'`` and ``z2'`` **[choice]**: 1.
     """
 
     xi_xi: Array = numeric(-2.0)
@@ -96,7 +114,18 @@ class LinearNormalFormPlant(AbstractPlant):
     With the design model's own numbers this plant *is* the design model, so the error
     ``E`` of (18) stays zero: a check of the whole loop. Extra stable modes can be
     appended with ``F_extra`` (unmodelled ``z2``, driven by ``xi_1`` through
-    ``g_extra`` and fed back into ``h`` through ``h_extra``).
+    ``g_extra`` and fed back into ``h`` through ``h_extra``). The fields
+    ``relative_degree`` (``r``, the length of ``a``) and ``order`` (``r`` plus the
+    lengths of ``g0`` and ``g_extra``) follow from the arguments.
+
+    Parameters
+    ----------
+    F0, g0, h0, a, b
+        The design model's (2) numbers: ``z' = F0 z + g0 xi_1``,
+        ``xi_r' = h0^T z + a^T xi + b u``.
+    F_extra, g_extra, h_extra
+        Extra stable modes ``z2' = F_extra z2 + g_extra xi_1``, fed back into ``xi_r'``
+        through ``h_extra^T z2``; ``None`` (the default) for none. Keyword-only.
     """
 
     F0: Array

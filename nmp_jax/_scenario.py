@@ -48,7 +48,15 @@ MAX_BUFFER = 10**6
 
 
 class ScenarioError(ValueError):
-    """A scenario that cannot be run; the message names the offending key."""
+    """A scenario that cannot be run; the message names the offending key.
+
+    Parameters
+    ----------
+    key
+        The offending key (``"network.F"``) or argument (``"lr"``); kept as ``.key``.
+    message
+        What is wrong with it; the error reads ``"key: message"``.
+    """
 
     def __init__(self, key: str, message: str):
         self.key = key
@@ -60,7 +68,29 @@ def _int_array(x):
 
 
 class NetworkConfig(eqx.Module):
-    """``[network]``: the adaptive element (15), (16), (22) and its initial weights."""
+    """``[network]``: the adaptive element (15), (16), (22) and its initial weights.
+
+    Parameters
+    ----------
+    enabled
+        ``False``: ``u_NN = 0`` and frozen weights.
+    hidden
+        ``n2``, the hidden units.
+    delay
+        ``d`` of (15), a positive multiple of the sample period.
+    window
+        ``n1`` of (15), at least the plant's order.
+    bias, slope
+        ``b_w`` and ``a`` of the sigmoid layer.
+    F, G
+        The adaptation gains of (22) (positive).
+    k
+        The sigma-modification gain of (22) (non-negative).
+    init_seed, init_scale
+        The seed and the half-width of the uniform draw of ``N0`` (:func:`initial_weights`).
+    N0, M0
+        Explicit initial weights, overriding the draw (``M0``: zero by default).
+    """
 
     enabled: bool = eqx.field(default=True, static=True)
     hidden: int = eqx.field(default=10, static=True)
@@ -78,7 +108,17 @@ class NetworkConfig(eqx.Module):
 
 
 class ObserverConfig(eqx.Module):
-    """``[observer]``: the error observer (21)."""
+    """``[observer]``: the error observer (21).
+
+    Parameters
+    ----------
+    variant
+        ``"known_input"`` (the default) or ``"printed"`` (21).
+    speed
+        The observer's poles are ``speed`` times those of the error dynamics.
+    K
+        An explicit observer gain, overriding ``speed``.
+    """
 
     variant: str = eqx.field(default="known_input", static=True)
     speed: Array = numeric(3.0)
@@ -86,7 +126,19 @@ class ObserverConfig(eqx.Module):
 
 
 class CompensatorConfig(eqx.Module):
-    """``[compensator]``: the Section 4 compensator (23)-(26)."""
+    """``[compensator]``: the Section 4 compensator (23)-(26).
+
+    Parameters
+    ----------
+    enabled
+        Whether the loop has the compensator.
+    lqr_R, lqr_Q
+        The LQR's input and state weights (``lqr_Q``: identity by default).
+    ltr_q
+        The LTR observer's recovery gain.
+    A, B, c, d
+        An explicit compensator (24), overriding the LQR/LTR design.
+    """
 
     enabled: bool = eqx.field(default=True, static=True)
     lqr_R: Array = numeric(1.0)
@@ -99,7 +151,21 @@ class CompensatorConfig(eqx.Module):
 
 
 class DisturbanceConfig(eqx.Module):
-    """``[disturbance]``: measurement noise, input disturbance, actuator saturation."""
+    """``[disturbance]``: measurement noise, input disturbance, actuator saturation.
+
+    Parameters
+    ----------
+    noise_std
+        The standard deviation of the measurement noise on ``y`` (``None``: none).
+    noise_seed
+        The seed of the noise.
+    input_constant
+        A constant added to the plant input.
+    input_step, input_step_time
+        A step of size ``input_step`` added to the plant input from ``input_step_time``.
+    saturation
+        The actuator limit (``inf``: none).
+    """
 
     noise_std: Array | None = None
     noise_seed: Array = eqx.field(default=0, converter=_int_array)
@@ -110,7 +176,17 @@ class DisturbanceConfig(eqx.Module):
 
 
 class FaultConfig(eqx.Module):
-    """``[fault]``: from ``time`` on, plant coefficient ``coefficient`` equals ``value``."""
+    """``[fault]``: from ``time`` on, plant coefficient ``coefficient`` equals ``value``.
+
+    Parameters
+    ----------
+    coefficient
+        The name of a plant coefficient (a field of :class:`CDC2002Plant`), or ``None``.
+    value
+        Its value from ``time`` on.
+    time
+        When the fault happens (``inf``: never).
+    """
 
     coefficient: str | None = eqx.field(default=None, static=True)
     value: Array = numeric(0.0)

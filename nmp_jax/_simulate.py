@@ -188,12 +188,24 @@ class SimulationConfig(eqx.Module):
 
 class RunningMetrics(eqx.Module):
     """Statistics accumulated at *every* sample instant while the run is alive, so they
-    do not depend on ``save_every`` and need no stored trajectory."""
+    do not depend on ``save_every`` and need no stored trajectory.
 
-    count: Array  # samples accumulated
-    sum_e2: Array  # sum of (y_ref - y)^2
-    sum_t_abs_e: Array  # sum of t |y_ref - y|
-    sum_u2: Array  # sum of u^2
+    Parameters
+    ----------
+    count
+        The samples accumulated.
+    sum_e2, sum_t_abs_e
+        The sums of ``(y_ref - y)^2`` and of ``t |y_ref - y|`` (ISE, ITAE).
+    sum_u2
+        The sum of ``u^2`` (control effort).
+    max_abs_e, max_abs_u, max_abs_u_nn
+        The largest ``|y_ref - y|``, ``|u|`` and ``|u_NN|``.
+    """
+
+    count: Array
+    sum_e2: Array
+    sum_t_abs_e: Array
+    sum_u2: Array
     max_abs_e: Array
     max_abs_u: Array
     max_abs_u_nn: Array
@@ -225,6 +237,31 @@ class Result(eqx.Module):
     and ``t_diverged`` say when it happened. ``metrics`` are accumulated over every
     sample instant up to the divergence (if any). Batched runs (``vmap``) carry a
     leading batch axis on every field.
+
+    Parameters
+    ----------
+    t
+        The sample instants saved.
+    y, y_meas, y_ref, yc
+        The plant output, its measurement (with noise), the reference model's output and
+        the command.
+    u, u_plant, u_nn, u_dc
+        The controller's output, the plant's input (disturbed, saturated), the network's
+        and the compensator's outputs.
+    delta1, delta2
+        The modelling errors (11) and (9) of the plant in force.
+    E, E_hat
+        The true error (18) and the observer's estimate (21).
+    norm_M, norm_N
+        The weights' norms (Frobenius for ``N``).
+    M_final, N_final
+        The weights at the end (at the divergence, if the run diverged).
+    status
+        A :class:`Status` code; ``status_name`` gives its name.
+    t_diverged
+        When the run diverged or its solver failed; ``inf`` if it finished.
+    metrics
+        The :class:`RunningMetrics` of every sample up to the divergence.
     """
 
     t: Array

@@ -22,6 +22,12 @@ class RK4(diffrax.AbstractERK):
     """Classical 4th-order Runge-Kutta (the "RK4" of textbooks and Simulink's ode4).
 
     Fixed step only: there is no embedded error estimate.
+
+    Parameters
+    ----------
+    scan_kind
+        diffrax's choice of loop over the stages (``None``, ``"lax"``, ``"checkpointed"``,
+        ``"bounded"``; see ``diffrax.AbstractERK``).
     """
 
     tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau

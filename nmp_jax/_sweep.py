@@ -487,7 +487,19 @@ def _atomic_savez(path: Path, **arrays) -> None:
 
 @dataclasses.dataclass
 class SweepResult:
-    """Per-run arrays (``runs``: name -> array, one row per run) and the summary."""
+    """Per-run arrays (``runs``: name -> array, one row per run) and the summary.
+
+    Parameters
+    ----------
+    runs
+        Name -> array, one row per run, as written to ``runs.npz``: ``index``, the draws
+        (``params``), and each loop's status, divergence time and metrics (``nn_status``,
+        ``nominal_rms_error``, ...).
+    summary
+        The statistics written to ``summary.json``.
+    plan
+        The plan the runs were drawn from (its draws, grids and structural variants).
+    """
 
     runs: dict[str, np.ndarray]
     summary: dict[str, Any]

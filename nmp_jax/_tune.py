@@ -788,7 +788,22 @@ def _update(optimizer, theta, opt_state, g):
 class TuneResult:
     """The final iterate (``scenario``, ``theta``), the best one seen (lowest training
     loss: ``best_scenario``, ``best_theta`` at step ``best_step``), the history, and the
-    mode the steps differentiated in (``"reverse"`` or ``"forward"``)."""
+    mode the steps differentiated in (``"reverse"`` or ``"forward"``).
+
+    Parameters
+    ----------
+    scenario, theta
+        The final iterate, as a scenario and as the tuned numbers.
+    history
+        ``"loss"``, ``"params"``, ``"grad_norm"`` and ``"wall_s"``: lists with one
+        entry per step (as in ``history.json``).
+    tunables
+        What was tuned (from :func:`resolve_tunables`).
+    best_theta, best_scenario, best_step
+        The iterate with the lowest training loss, and its step.
+    mode
+        ``"reverse"`` or ``"forward"``: how the steps differentiated.
+    """
 
     scenario: Scenario
     theta: dict[str, jax.Array]
@@ -797,7 +812,7 @@ class TuneResult:
     best_theta: dict[str, jax.Array]
     best_scenario: Scenario
     best_step: int
-    mode: Literal["reverse", "forward"] = "reverse"  # how the steps differentiated
+    mode: Literal["reverse", "forward"] = "reverse"
 
 
 def tune(

@@ -1,19 +1,25 @@
-"""Every exported function documents each of its arguments (numpydoc ``Parameters``),
-and documents none it does not take."""
+"""Every exported function and class documents each of its arguments (numpydoc
+``Parameters``), and documents none it does not take."""
 
 from __future__ import annotations
 
+import enum
 import inspect
 
 import pytest
 
 import nmp_jax as nj
 
-#: the exported functions (classes document their fields in their own docstrings)
+#: the exported functions, and the exported classes (whose constructors' arguments are
+#: their fields, for the modules and result types); enums list their members instead
 FUNCTIONS = [
     (name, obj)
     for name, obj in sorted(vars(nj).items())
-    if not name.startswith("_") and inspect.isfunction(inspect.unwrap(obj))
+    if not name.startswith("_")
+    and (
+        inspect.isfunction(inspect.unwrap(obj))
+        or (inspect.isclass(obj) and not issubclass(obj, enum.Enum))
+    )
 ]
 
 
