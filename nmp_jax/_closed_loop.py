@@ -13,6 +13,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from ._buffer import RingBuffer, buffer_length
@@ -20,7 +21,7 @@ from ._command import Command
 from ._compensator import Compensator, augmented_error_matrix
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
 from ._disturbance import Disturbance
-from ._fields import stack_scalars
+from ._fields import require_instance, stack_scalars, static_problem
 from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
 from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
@@ -426,6 +427,10 @@ def design(
     checks
         Attach :meth:`Design.checks` to ``P`` as ``eqx.error_if`` runtime checks.
     """
+    if observer_K is None and np.ndim(observer_speed) != 0:
+        raise ValueError(
+            f"`observer_speed` must be a scalar, got shape {np.shape(observer_speed)}."
+        )
     ref = reference_model(model, controller)
     A, C, bbar = ref.Abar, ref.Cbar, ref.bbar
     if compensator is not None:
@@ -528,6 +533,21 @@ def assemble(
         A :func:`design` of ``model`` and ``controller`` made earlier (with its own
         ``checks``); then the design arguments above are not used.
     """
+    for name, value, cls in (
+        ("plant", plant, AbstractPlant), ("model", model, DesignModel),
+        ("controller", controller, LinearController), ("command", command, Command),
+        ("network", network, AdaptiveElement), ("disturbance", disturbance, Disturbance),
+        ("design", design, Design), ("M0", M0, (jax.Array, np.ndarray, list, tuple)),
+        ("N0", N0, (jax.Array, np.ndarray, list, tuple)),
+    ):  # fmt: skip
+        if value is not None or name in ("M0", "N0"):
+            require_instance(name, value, cls)
+    for name, value, kind in (
+        ("sample_period", sample_period, "number"), ("delay_steps", delay_steps, "integer"),
+        ("window", window, "integer"), ("network_enabled", network_enabled, "bool"),
+    ):  # fmt: skip
+        if problem := static_problem(value, kind):
+            raise ValueError(f"`{name}` {problem}.")
     if plant.relative_degree != model.relative_degree:
         raise ValueError(
             f"`model` has relative degree {model.relative_degree} but `plant` has "
@@ -535,8 +555,6 @@ def assemble(
         )
     if model.order > plant.order:
         raise ValueError(f"`model` order m={model.order} exceeds `plant` order n={plant.order}.")
-    if int(delay_steps) < 1:
-        raise ValueError(f"`delay_steps` must be a positive integer, got {delay_steps}.")
     if window < plant.order:
         raise ValueError(
             f"`window` n1={window} is smaller than the plant order n={plant.order}; "

@@ -61,6 +61,45 @@ def stack_scalars(*xs: Array) -> Array:
     return jnp.concatenate([jnp.reshape(x, (1,)) for x in xs])
 
 
+def require_instance(name: str, value: Any, cls: type | tuple[type, ...]) -> None:
+    """Raise ``TypeError`` naming the argument ``name`` unless ``value`` is a ``cls``."""
+    if not isinstance(value, cls):
+        names = " or ".join(c.__name__ for c in (cls if isinstance(cls, tuple) else (cls,)))
+        article = "an" if names[0] in "AEIOU" else "a"
+        raise TypeError(
+            f"`{name}` must be {article} {names}, got {type(value).__name__}: {one_line(value)}"
+        )
+
+
+def one_line(value: Any, width: int = 80) -> str:
+    """``repr(value)`` on one line (a module's repr spans many), cut at ``width``."""
+    text = " ".join(repr(value).split())
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+def static_problem(value: Any, kind: str = "number") -> str | None:
+    """What is wrong with ``value`` as a static setting of ``kind`` (``"number"``: a
+    finite real > 0; ``"integer"``: an integer >= 1; ``"bool"``), or ``None``. Static
+    settings are hashed into the key of the compiled program, so an array there fails
+    inside ``jit`` (and leaves the cache broken); a Python or NumPy scalar is needed."""
+    is_bool = isinstance(value, bool | np.bool_)
+    if kind == "bool":
+        return None if is_bool else f"must be True or False, got {value!r}"
+    types = int | np.integer if kind == "integer" else int | float | np.integer | np.floating
+    if is_bool or not isinstance(value, types):
+        what = "an integer" if kind == "integer" else "a number"
+        if isinstance(value, jax.Array | np.ndarray):
+            what += " (a static setting: a Python scalar, not an array)"
+        return f"must be {what}, got {value!r}"
+    if kind == "integer":
+        return None if value >= 1 else f"must be an integer >= 1, got {value!r}"
+    return (
+        None
+        if math.isfinite(value) and value > 0
+        else f"must be a finite number > 0, got {value!r}"
+    )
+
+
 def finite_or_none(x: Any) -> Any:
     """``x`` for JSON, which has no inf or NaN: a non-finite number becomes ``None``,
     through dicts, lists and arrays (which become nested lists); numbers become floats,

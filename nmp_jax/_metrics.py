@@ -11,7 +11,8 @@ from ._simulate import Result
 
 
 def tracking_rms(result: Result) -> Array:
-    """RMS of ``y_ref - y`` over the sample instants before any divergence.
+    """RMS of ``y_ref - y`` over the sample instants before any divergence (0 if there
+    is none: a run that diverged at once; its ``status`` says so).
 
     Parameters
     ----------

@@ -6,6 +6,7 @@ import abc
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike
 
 from ._fields import numeric, stack_scalars
@@ -94,6 +95,13 @@ class CDC2002Plant(AbstractPlant):
     xi_power_z2: int = eqx.field(default=1, static=True)
     relative_degree: int = eqx.field(default=1, static=True, init=False)
     order: int = eqx.field(default=3, static=True, init=False)
+
+    def __check_init__(self):
+        for name in ("xi_power_z1", "xi_power_z2"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+                # x^1.5 of a negative xi is NaN, x^-1 at xi = 0 infinite
+                raise ValueError(f"`{name}` must be a non-negative integer, got {v!r}.")
 
     def internal(self, z0: Array, xi: Array) -> Array:
         z1, z2 = z0[0], z0[1]

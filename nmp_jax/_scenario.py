@@ -27,11 +27,11 @@ from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
 from ._disturbance import Disturbance
-from ._fields import numeric, strongly_typed
+from ._fields import numeric, require_instance, static_problem, strongly_typed
 from ._linear import eigenvalues
 from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
-from ._plant import AbstractPlant, CDC2002Plant
+from ._plant import AbstractPlant, CDC2002Plant, LinearNormalFormPlant
 from ._sharding import auto_axes_when_explicit
 from ._simulate import Result, SimulationConfig, simulate
 from ._solvers import SOLVERS
@@ -61,6 +61,10 @@ class ScenarioError(ValueError):
     def __init__(self, key: str, message: str):
         self.key = key
         super().__init__(f"{key}: {message}")
+
+
+#: NetworkConfig's static settings, checked as such (``static_problem``)
+_NETWORK_STATICS = {"enabled": "bool", "hidden": "integer", "delay": "number", "window": "integer"}
 
 
 def _int_array(x):
@@ -105,6 +109,11 @@ class NetworkConfig(eqx.Module):
     init_scale: Array = numeric(0.5)
     N0: Array | None = None
     M0: Array | None = None
+
+    def __check_init__(self):
+        for name, kind in _NETWORK_STATICS.items():
+            if problem := static_problem(getattr(self, name), kind):
+                raise ScenarioError(f"network.{name}", problem)
 
 
 class ObserverConfig(eqx.Module):
@@ -244,6 +253,12 @@ class Scenario(eqx.Module):
     sample_period: float = eqx.field(default=0.01, static=True)
     plant_x0: Array | None = None
 
+    def __check_init__(self):
+        for name, cls in _SECTION_TYPES.items():
+            require_instance(name, getattr(self, name), cls)
+        if problem := static_problem(self.sample_period):
+            raise ScenarioError("simulation.sample_period", problem)
+
     @property
     def delay_steps(self) -> int:
         """``d / Ts``; raises if ``d`` is not a whole multiple of ``Ts``."""
@@ -265,6 +280,14 @@ class Scenario(eqx.Module):
             )
         return D
 
+
+#: the type of each section of a :class:`Scenario`
+_SECTION_TYPES = {
+    "plant": AbstractPlant, "model": DesignModel, "controller": LinearController,
+    "command": Command, "network": NetworkConfig, "observer": ObserverConfig,
+    "compensator": CompensatorConfig, "disturbance": DisturbanceConfig, "fault": FaultConfig,
+    "simulation": SimulationConfig,
+}  # fmt: skip
 
 #: the sections of a scenario that its design reads (:func:`design_of`): a setting
 #: elsewhere (the plant, the command, the network, the horizon) never changes it
@@ -379,8 +402,21 @@ def build(
         ``design_of(s)`` of a scenario ``s`` whose :data:`DESIGN_SECTIONS` equal
         ``scenario``'s (default: ``design_of(scenario, checks=checks)``).
     """
+    require_instance("scenario", scenario, Scenario)
+    check_concrete(scenario)
     if design is None:
         design = design_of(scenario, checks=checks)
+    else:
+        require_instance("design", design, Design)
+        # a design of other DESIGN_SECTIONS would be taken silently (the sizes aside)
+        if (design.compensator is None) == scenario.compensator.enabled or (
+            design.observer.variant != scenario.observer.variant
+        ):
+            raise ScenarioError(
+                "design",
+                "is not of this scenario: its compensator or observer variant differs "
+                "(give design_of(s) of a scenario s with the same design sections)",
+            )
     net = scenario.network
     D = scenario.delay_steps
     r = scenario.model.relative_degree
@@ -428,7 +464,11 @@ def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
         Override ``scenario.network.enabled`` (``False``: ``u_NN = 0``, the compensator
         kept; :func:`nominal_scenario` gives the nominal loop).
     """
-    return _run(scenario, design_of(scenario), network_enabled)
+    require_instance("scenario", scenario, Scenario)
+    check_concrete(scenario)
+    d, verdicts = _design_verdicts(scenario)
+    raise_failed_checks(scenario, verdicts)  # with the key, where they are concrete
+    return _run(scenario, checked(d, verdicts), network_enabled)
 
 
 @eqx.filter_jit
@@ -489,6 +529,8 @@ _SEED = (lambda v: 0 <= v < 2**31, "must lie in [0, 2**31)")
 #: checks a file's values against it, and a sweep the values its draws can reach.
 BOUNDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "command.period": _POSITIVE,
+    "plant.xi_u": (lambda v: v != 0, "the input gain must be nonzero"),
+    "model.b": (lambda v: v != 0, "the design model's input gain must be nonzero"),
     "network.F": (_POSITIVE[0], "adaptation gain must be > 0"),
     "network.G": (_POSITIVE[0], "adaptation gain must be > 0"),
     "network.k": (_NON_NEGATIVE[0], "sigma-modification gain must be >= 0"),
@@ -660,11 +702,10 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
 
     # -- plant
     x0 = pl.pop("initial_state", None)
-    for k in ("xi_power_z1", "xi_power_z2"):
-        if k in pl:
-            _require(f"plant.{k}", pl[k] >= 0, f"must be a non-negative integer, got {pl[k]}")
-    _require("plant.xi_u", pl.get("xi_u", 1.0) != 0, "the input gain must be nonzero")
-    plant = CDC2002Plant(**pl)
+    try:
+        plant = CDC2002Plant(**pl)
+    except ValueError as e:  # its messages open with the field in backticks
+        raise ScenarioError(f"plant.{str(e).split('`')[1]}", str(e)) from None
     if x0 is not None:
         _require(
             "plant.initial_state",
@@ -744,24 +785,6 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
 
     # -- network
     network = NetworkConfig(**net)
-    _require(
-        "network.window",
-        network.window >= plant.order,
-        f"window n1={network.window} is smaller than the plant order n={plant.order}; (15) needs n1 >= n",
-    )
-    n_eta = eta_length(network.window, plant.relative_degree)
-    if network.N0 is not None:
-        _require(
-            "network.N0",
-            network.N0.shape == (n_eta, network.hidden),
-            f"must have shape ({n_eta}, {network.hidden}) = (len(eta), hidden), got {network.N0.shape}",
-        )
-    if network.M0 is not None:
-        _require(
-            "network.M0",
-            network.M0.shape == (network.hidden + 1,),
-            f"must have {network.hidden + 1} entries (hidden + 1), got {network.M0.shape[0]}",
-        )
 
     # -- observer
     if "variant" in obs:
@@ -773,24 +796,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     observer = ObserverConfig(**obs)
 
     # -- compensator
-    explicit = [k for k in ("A", "B", "c", "d") if k in cmp]
-    _require(
-        "compensator",
-        len(explicit) in (0, 4),
-        f"explicit matrices need all of A, B, c, d; got only {explicit}",
-    )
     compensator = CompensatorConfig(**cmp)
 
     # -- disturbance and fault
     disturbance = DisturbanceConfig(**dist)
-    if "coefficient" in flt:
-        _require(
-            "fault.coefficient",
-            flt["coefficient"] in _PLANT_COEFFS,
-            f"must be one of the plant coefficients {_PLANT_COEFFS}, got {flt['coefficient']!r}",
-        )
-    else:
-        _require("fault", not flt, "a fault needs `coefficient`")
+    _require("fault", "coefficient" in flt or not flt, "a fault needs `coefficient`")
     fault = FaultConfig(**flt)
 
     scenario = Scenario(
@@ -808,6 +818,88 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         sample_period=Ts,
         plant_x0=x0,
     )
+    validate(scenario)
+    return scenario
+
+
+#: settings that may be infinite: a step or a fault that never comes, no saturation
+_MAY_BE_INFINITE = ("disturbance.input_step_time", "disturbance.saturation", "fault.time")
+#: the scalar settings of the sections (a vector there would broadcast through the loop)
+_SCALARS = tuple(
+    f"{section}.{key}"
+    for section in ("command", "network", "observer", "compensator", "disturbance", "fault")
+    for key, kind in SCHEMA[section].items()
+    if kind in (_FLOAT, _INT)
+)
+_INTEGERS = ("network.init_seed", "disturbance.noise_seed")  # seeds, the traced integers
+
+
+def _plant_coefficients(plant: AbstractPlant) -> tuple[str, ...]:
+    """The names of the plant's numeric fields, in order: what a fault may change."""
+    return tuple(
+        f.name
+        for f in dataclasses.fields(plant)
+        if not f.metadata.get("static", False) and eqx.is_array(getattr(plant, f.name, None))
+    )
+
+
+def check_concrete(scenario: Scenario) -> None:
+    """Raise :class:`ScenarioError` naming the setting for what the loader refuses in a
+    scenario made in Python: a number that is NaN, infinite (but for
+    ``_MAY_BE_INFINITE``) or outside :data:`BOUNDS`, a list or a string where a number
+    goes, a vector for a scalar setting, a structure that does not fit (window, weights,
+    compensator matrices, fault coefficient, relative degrees) and sizes that would
+    exhaust memory. Traced numbers are skipped: a sweep checks its draws' reach in
+    ``make_plan``, and ``jit`` or ``vmap`` callers check theirs before tracing."""
+    # a plant of the user's own may hold other leaves (functions, keys, lists of layers)
+    own_plant = not isinstance(scenario.plant, CDC2002Plant | LinearNormalFormPlant)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(scenario):
+        name = ".".join(str(getattr(k, "name", getattr(k, "idx", k))) for k in path)
+        if isinstance(leaf, jax.core.Tracer):
+            continue
+        if own_plant and path[0].name == "plant":
+            if not (eqx.is_array(leaf) and jnp.issubdtype(leaf.dtype, jnp.floating)):
+                continue
+        elif not all(isinstance(k, jax.tree_util.GetAttrKey) for k in path):
+            top = ".".join(k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey))
+            raise ScenarioError(top, "must be a number or an array, not a list or tuple")
+        elif isinstance(leaf, str) or not eqx.is_array_like(leaf):
+            raise ScenarioError(name, f"must be a number or an array, got {leaf!r}")
+        a = np.asarray(leaf)
+        if name in _SCALARS and a.shape != ():
+            raise ScenarioError(name, f"must be a scalar, got shape {a.shape}")
+        if name in _INTEGERS and a.dtype.kind not in "iu":
+            raise ScenarioError(name, f"must be an integer, got {leaf!r}")
+        if a.dtype.kind == "f":
+            if np.isnan(a).any():
+                raise ScenarioError(name, "must not be NaN")
+            if name not in _MAY_BE_INFINITE and np.isinf(a).any():
+                if path[0].name == "controller":  # from a transfer function, most likely
+                    raise ScenarioError(
+                        "controller",
+                        f"{name} is not finite: the controller's coefficients overflow (a "
+                        "leading denominator coefficient near zero?)",
+                    )
+                raise ScenarioError(name, "must be finite")
+        if bad := out_of_bounds(name, leaf):
+            raise ScenarioError(name, f"{bad[1]}, got {bad[0]}")
+    plant, model, network = scenario.plant, scenario.model, scenario.network
+    _require(
+        "model",
+        model.relative_degree == plant.relative_degree,
+        f"has relative degree {model.relative_degree} but the plant has "
+        f"{plant.relative_degree}; the method needs them equal",
+    )
+    _require(
+        "model",
+        model.order <= plant.order,
+        f"order {model.order} exceeds the plant's {plant.order}",
+    )
+    _require(
+        "network.window",
+        network.window >= plant.order,
+        f"window n1={network.window} is smaller than the plant order n={plant.order}; (15) needs n1 >= n",
+    )
     # sizes beyond any sensible scenario (typos): refused before they exhaust memory
     n_eta = eta_length(network.window, plant.relative_degree)
     _require(
@@ -823,8 +915,43 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         f"d/Ts={scenario.delay_steps} with window n1={network.window} needs a ring buffer "
         f"of {length} samples, more than {MAX_BUFFER}",
     )
-    validate(scenario)
-    return scenario
+    if network.N0 is not None:
+        _require(
+            "network.N0",
+            np.shape(network.N0) == (n_eta, network.hidden),
+            f"must have shape ({n_eta}, {network.hidden}) = (len(eta), hidden), got {np.shape(network.N0)}",
+        )
+    if network.M0 is not None:
+        _require(
+            "network.M0",
+            np.shape(network.M0) == (network.hidden + 1,),
+            f"must have {network.hidden + 1} entries (hidden + 1), got {np.shape(network.M0)[0] if np.ndim(network.M0) else np.shape(network.M0)}",
+        )
+    cfg = scenario.compensator
+    explicit = [k for k in ("A", "B", "c", "d") if getattr(cfg, k) is not None]
+    _require(
+        "compensator",
+        len(explicit) in (0, 4),
+        f"explicit matrices need all of A, B, c, d; got only {explicit}",
+    )
+    ref = jax.eval_shape(reference_model, scenario.model, scenario.controller)
+    _shape_checks(scenario, ref.Abar.shape[0], ref.Cbar.shape[0])
+    lqr_Q = scenario.compensator.lqr_Q
+    if cfg.enabled and lqr_Q is not None and not isinstance(lqr_Q, jax.core.Tracer):
+        Ql = np.asarray(lqr_Q)
+        _require(
+            "compensator.lqr_Q",
+            np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0,
+            "must be symmetric positive semi-definite",
+        )
+    coefficient = scenario.fault.coefficient
+    if coefficient is not None:
+        coefficients = _plant_coefficients(plant)
+        _require(
+            "fault.coefficient",
+            coefficient in coefficients,
+            f"must be one of the plant coefficients {coefficients}, got {coefficient!r}",
+        )
 
 
 def _shape_checks(scenario: Scenario, nx: int, nz: int) -> None:
@@ -875,6 +1002,19 @@ _CHECK_KEYS = {
 }
 
 
+def raise_failed_checks(scenario: Scenario, checks: list[tuple[Array, str]]) -> None:
+    """Raise :class:`ScenarioError` naming the key for the first failed design check
+    (:meth:`~nmp_jax.Design.checks` of ``scenario``'s design); traced verdicts are left
+    to the ``eqx.error_if`` that :func:`checked` attaches."""
+    for ok, message in checks:
+        if not isinstance(ok, jax.core.Tracer) and not bool(ok):
+            section = message.split(":")[0]
+            key = _CHECK_KEYS.get(section, section)
+            if section == "observer" and scenario.observer.K is None:
+                key = "observer.speed"
+            raise ScenarioError(key, message.split(": ", 1)[1])
+
+
 def validate(scenario: Scenario) -> None:
     """Check the design conditions eagerly, raising :class:`ScenarioError` naming keys.
 
@@ -887,9 +1027,8 @@ def validate(scenario: Scenario) -> None:
         The scenario to check.
     """
     _ = scenario.delay_steps  # d a whole multiple of Ts (raises naming network.delay)
+    check_concrete(scenario)
     ref = reference_model(scenario.model, scenario.controller)
-    nx, nz = ref.Abar.shape[0], ref.Cbar.shape[0]
-    _shape_checks(scenario, nx, nz)
     _require(
         "controller",
         bool(np.all(np.isfinite(np.asarray(ref.Abar)))),
@@ -902,21 +1041,8 @@ def validate(scenario: Scenario) -> None:
         bool(np.all(ev.real < 0)),
         f"Abar of (4) is not Hurwitz (eigenvalues {np.round(ev, 4)}); the controller does not stabilise the design model",
     )
-    if scenario.compensator.enabled and scenario.compensator.lqr_Q is not None:
-        Ql = np.asarray(scenario.compensator.lqr_Q)
-        _require(
-            "compensator.lqr_Q",
-            np.allclose(Ql, Ql.T) and np.min(np.linalg.eigvalsh(Ql)) >= 0,
-            "must be symmetric positive semi-definite",
-        )
     d, checks = _design_verdicts(scenario)
-    for ok, message in checks:
-        if not bool(ok):
-            section = message.split(":")[0]
-            key = _CHECK_KEYS.get(section, section)
-            if section == "observer" and scenario.observer.K is None:
-                key = "observer.speed"
-            raise ScenarioError(key, message.split(": ", 1)[1])
+    raise_failed_checks(scenario, checks)
     # the horizon, solver, Ts and d do not change the initial weights: fixed values for
     # these static fields keep one compiled check per structure
     neutral = dataclasses.replace(

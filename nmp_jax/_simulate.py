@@ -27,7 +27,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ClosedLoop, LoopState, Signals
-from ._fields import strongly_typed
+from ._fields import require_instance, static_problem, strongly_typed
 from ._lowered import lower
 from ._sharding import auto_axes_when_explicit
 from ._solvers import (
@@ -57,6 +57,11 @@ MAX_SUBSTEPS = 1000
 MAX_SAMPLES = 2**31 - 1
 #: checkpointing schemes of :class:`SimulationConfig`
 CHECKPOINTING = ("blocks", "treeverse")
+#: SimulationConfig's static numbers and counts, checked as such (``static_problem``)
+STATIC_KINDS = {
+    "t1": "number", "rtol": "number", "atol": "number", "divergence_bound": "number",
+    "substeps": "integer", "save_every": "integer", "max_steps": "integer", "adaptive": "bool",
+}  # fmt: skip
 
 
 class SimulationConfig(eqx.Module):
@@ -125,6 +130,12 @@ class SimulationConfig(eqx.Module):
     differentiation: str = eqx.field(default="reverse", static=True)
 
     def __check_init__(self):
+        for name, kind in STATIC_KINDS.items():
+            v = getattr(self, name)
+            if name == "divergence_bound" and v == float("inf"):
+                continue  # only a non-finite state is a divergence then
+            if problem := static_problem(v, kind):
+                raise ValueError(f"`{name}` {problem}.")
         if self.differentiation not in ("reverse", "forward"):
             raise ValueError(
                 f"`differentiation` must be 'reverse' or 'forward', got {self.differentiation!r}."
@@ -142,12 +153,6 @@ class SimulationConfig(eqx.Module):
                 f"`solver` {self.solver!r} has no error estimate; with `adaptive = true` "
                 f"choose one of {ADAPTIVE_SOLVERS}."
             )
-        if not self.t1 > 0:
-            raise ValueError(f"`t1` must be positive, got {self.t1}.")
-        for name in ("substeps", "save_every", "max_steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"`{name}` must be a positive integer, got {v!r}.")
         if self.substeps > MAX_SUBSTEPS:
             # the fixed steps of an interval are unrolled into the compiled program
             raise ValueError(
@@ -162,8 +167,6 @@ class SimulationConfig(eqx.Module):
             raise ValueError(
                 f"`checkpoints` must be None or a positive integer, got {self.checkpoints!r}."
             )
-        if not self.divergence_bound > 0:
-            raise ValueError(f"`divergence_bound` must be positive, got {self.divergence_bound}.")
 
     def num_samples(self, sample_period: float) -> int:
         """``K = t1 / Ts``, checked to be a whole number."""
@@ -216,6 +219,9 @@ class RunningMetrics(eqx.Module):
         return cls(jnp.zeros((), jnp.int32), z, z, z, z, z, z)
 
     def update(self, alive: Array, t: Array, e: Array, u: Array, u_nn: Array) -> RunningMetrics:
+        # a sample whose signals are not finite (a NaN reaching a traced input) is not
+        # counted: the statistics stay those of the finite part
+        alive = alive & jnp.isfinite(e) & jnp.isfinite(u) & jnp.isfinite(u_nn)
         w = jnp.where(alive, 1.0, 0.0).astype(e.dtype)
         ae = jnp.where(alive, jnp.abs(e), 0.0)
         return RunningMetrics(
@@ -479,6 +485,8 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     Result
     """
     config = SimulationConfig() if config is None else config
+    require_instance("loop", loop, ClosedLoop)
+    require_instance("config", config, SimulationConfig)
     K = config.num_samples(loop.sample_period)
     S = config.save_every
     Ts = loop.sample_period

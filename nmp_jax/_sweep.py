@@ -26,16 +26,19 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._closed_loop import Design
-from ._fields import finite_or_none, strongly_typed
+from ._fields import finite_or_none, one_line, require_instance, strongly_typed
 from ._metrics import run_metrics
 from ._observer import OBSERVER_VARIANTS
 from ._scenario import (
     BOUNDS,
     Scenario,
     ScenarioError,
+    _design_verdicts,
     build,
+    check_concrete,
     design_of,
     out_of_bounds,
+    raise_failed_checks,
     read_text,
     require_int,
     require_seed,
@@ -219,6 +222,7 @@ class SweepPlan:
     grids: tuple[tuple[str, tuple[float, ...]], ...]
     variants: tuple[tuple[tuple[str, Any], ...], ...]  # ((path, value), ...) per variant
     n: int  # draws per grid point and variant
+    shapes: tuple[tuple[int, ...], ...] = ()  # of each draw's setting (default: scalars)
 
     @property
     def grid_points(self) -> int:
@@ -234,7 +238,17 @@ class SweepPlan:
 
     @property
     def param_names(self) -> tuple[str, ...]:
-        return tuple(p for p, _ in self.draws) + tuple(p for p, _ in self.grids)
+        """The columns of ``runs["params"]``: each drawn setting, a vector or matrix
+        entry by entry (``plant_x0[0]``), then the grids."""
+        shapes = self.shapes or ((),) * len(self.draws)
+        names = []
+        for (path, _), shape in zip(self.draws, shapes, strict=True):
+            names += (
+                [path]
+                if shape == ()
+                else [f"{path}[{','.join(map(str, i))}]" for i in np.ndindex(*shape)]
+            )
+        return tuple(names) + tuple(p for p, _ in self.grids)
 
 
 def _finite_number(key: str, value: Any, *, scalar: bool = True) -> None:
@@ -286,8 +300,15 @@ def _check_reach(key: str, path: str, values: Sequence[Any]) -> None:
 
 def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
     """Resolve paths (``plant.*``), grids and structural variants."""
-    if n < 1:
-        raise ScenarioError("n", f"must be >= 1, got {n}")
+    require_instance("scenario", scenario, Scenario)
+    require_int("n", n, 1)
+    if isinstance(perturbations, Perturbation) or not all(
+        isinstance(p, Perturbation) for p in perturbations
+    ):
+        raise ScenarioError(
+            "perturbations", f"must be a list of Perturbation, got {one_line(perturbations, 120)}"
+        )
+    check_concrete(scenario)
     draws, grids, structural = [], [], []
     for p in perturbations:
         if p.kind == "structural":
@@ -300,6 +321,15 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
         else:
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
     for path, p in draws:
+        nominal = _get(scenario, path)
+        if jnp.issubdtype(jnp.result_type(nominal), jnp.integer) and p.kind == "uniform":
+            for name in ("low", "high"):
+                v = getattr(p, name)
+                if v is not None and not float(np.max(np.abs(v - np.round(v)))) == 0:
+                    raise ScenarioError(
+                        f"perturbation {p.path!r}.{name}",
+                        f"{path} is an integer setting: give whole numbers, got {v}",
+                    )
         if path in BOUNDS:  # all scalars
             _check_reach(f"perturbation {p.path!r}", path, _reach(p, _get(scenario, path)))
     for path, grid in grids:
@@ -312,7 +342,8 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
         raise ScenarioError(f"perturbation {sorted(dup)[0]!r}", "is perturbed twice")
     combos = itertools.product(*[[(p.path, v) for v in p.values] for p in structural])
     variants = tuple(tuple(c) for c in combos) or ((),)
-    return SweepPlan(tuple(draws), tuple(grids), variants, n)
+    shapes = tuple(tuple(np.shape(_get(scenario, path))) for path, _ in draws)
+    return SweepPlan(tuple(draws), tuple(grids), variants, n, shapes)
 
 
 def draw_varies(p: Perturbation, nominal: Any) -> bool:
@@ -368,19 +399,19 @@ def perturbed(
     for i, (path, p) in enumerate(plan.draws):
         v = _draw(jnp.asarray(_get(scenario, path)), p, jax.random.fold_in(run_key, i))
         scenario = _set(scenario, path, v)
-        values.append(jnp.asarray(v, float))
+        values.append(jnp.ravel(jnp.asarray(v, float)))  # a vector setting: entry by entry
     sizes = [len(grid) for _, grid in plan.grids]
     strides = [math.prod(sizes[i + 1 :]) for i in range(len(sizes))]
     g = index // plan.n
     for (path, grid), stride in zip(plan.grids, strides, strict=False):
         v = jnp.asarray(grid, dtype=float)[(g // stride) % len(grid)]
         scenario = _set(scenario, path, v.astype(jnp.result_type(_get(scenario, path))))
-        values.append(v)
+        values.append(jnp.reshape(v, (1,)))
     # a fresh noise realisation per run (used only if the scenario has noise)
     noise_key = jax.random.fold_in(run_key, len(plan.draws))
     seed = jax.random.randint(noise_key, (), 0, 2**31 - 1, jnp.int32)
     scenario = _set(scenario, NOISE_SEED, seed)
-    params = jnp.stack(values) if values else jnp.zeros((0,))
+    params = jnp.concatenate(values) if values else jnp.zeros((0,))
     return scenario, params
 
 
@@ -565,10 +596,11 @@ def sweep(
     -------
     SweepResult
     """
-    perturbations = list(
-        default_perturbations(scenario) if perturbations is None else perturbations
-    )
-    plan = make_plan(scenario, perturbations, n)
+    if perturbations is None:
+        perturbations = default_perturbations(scenario)
+    elif isinstance(perturbations, list | tuple):
+        perturbations = list(perturbations)
+    plan = make_plan(scenario, perturbations, n)  # which checks them
     require_int("chunk_size", chunk_size, 1)
     require_int("first_index", first_index, 0)
     require_seed("key", key)
@@ -580,6 +612,8 @@ def sweep(
     lead = jax.process_index() == 0
     devices = list(jax.devices() if devices is None else devices)
     nd = len(devices)
+    if not nd or not all(isinstance(d, jax.Device) for d in devices):
+        raise ScenarioError("devices", f"must be a non-empty list of jax devices, got {devices!r}")
     chunk_size = max(nd, int(math.ceil(chunk_size / nd)) * nd)
     asked = chunk_size  # the fingerprint's, as before the cap: such a folder still resumes
     # no chunk longer than a variant's runs (to a multiple of the devices): padding
@@ -629,6 +663,9 @@ def sweep(
             except ValueError as e:
                 settings = ", ".join(f"{p} = {v!r}" for p, v in variant)
                 raise ScenarioError(f"perturbation variant {settings}", str(e)) from None
+        # the design checks (the chunks' programs run without them), at the base values
+        for s in (sc, nominal_scenario(sc)):
+            raise_failed_checks(s, _design_verdicts(s)[1])
         designs = _designs(sc, plan)
         for start in range(0, R, chunk_size):
             stop = min(R, start + chunk_size)

@@ -28,12 +28,15 @@ import numpy as np
 import optax
 
 from ._closed_loop import Design
-from ._fields import finite_or_none, strongly_typed
+from ._fields import finite_or_none, one_line, require_instance, strongly_typed
+from ._linear import is_positive_definite
 from ._scenario import (
     Scenario,
     ScenarioError,
+    _design_verdicts,
     build,
-    design_of,
+    check_concrete,
+    raise_failed_checks,
     require_int,
     require_seed,
     touches_design,
@@ -227,6 +230,12 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
         Short names (``ALIASES``: ``F``, ``G``, ``k``, ``Q``, ``speed``, ...) or dotted
         paths (``network.slope``, ``plant.z1_xi``).
     """
+    require_instance("scenario", scenario, Scenario)
+    check_concrete(scenario)
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise ScenarioError(
+            "params", f"must be a list of names, such as ['F', 'G', 'k'], got {names!r}"
+        )
     if not names:
         raise ScenarioError("params", "name at least one parameter")
     out = []
@@ -264,6 +273,11 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
             if _get(scenario, path) is None:
                 scenario = _set(scenario, path, _default_matrix(scenario, path))
             value = jnp.asarray(_get(scenario, path), float)
+            if not isinstance(value, jax.core.Tracer) and not is_positive_definite(value):
+                raise ScenarioError(
+                    name,
+                    f"{path} must be positive definite to be tuned through its Cholesky factor",
+                )
             out.append(Tunable(path, "cholesky", tuple(value.shape)))
             continue
         try:
@@ -306,7 +320,15 @@ def initial_theta(scenario: Scenario, tunables: Sequence[Tunable]) -> dict[str, 
     tunables
         The tunables, from :func:`resolve_tunables`.
     """
+    _require_tunables(tunables)
     return {t.path: t.to_theta(jnp.asarray(_get(scenario, t.path), float)) for t in tunables}
+
+
+def _require_tunables(tunables: Any) -> None:
+    if isinstance(tunables, str) or not all(isinstance(t, Tunable) for t in tunables):
+        raise ScenarioError(
+            "tunables", f"must be Tunables from resolve_tunables, got {one_line(tunables, 120)}"
+        )
 
 
 def apply_theta(
@@ -323,6 +345,12 @@ def apply_theta(
     theta
         Unconstrained parameters by path, as :func:`initial_theta` gives them.
     """
+    _require_tunables(tunables)
+    if not isinstance(theta, dict) or not {t.path for t in tunables} <= set(theta):
+        got = sorted(theta) if isinstance(theta, dict) else type(theta).__name__
+        raise ScenarioError(
+            "theta", f"must be a dict with the keys {[t.path for t in tunables]}, got {got}"
+        )
     for t in tunables:
         scenario = _set(scenario, t.path, t.from_theta(theta[t.path]))
     return scenario
@@ -370,6 +398,11 @@ def auto_blocks(steps: int) -> int:
     divisors = [d for d in range(1, math.isqrt(steps) + 1) if steps % d == 0]
     best = min((q for d in divisors for q in (d, steps // d)), key=lambda n: (cost(n), n))
     return best if cost(best) <= AUTO_BLOCKS_SLACK * cost(b) else b
+
+
+def _list_as_tuple(x: Any) -> Any:
+    # static fields are hashed: a list (as resolve_tunables gives) becomes a tuple
+    return tuple(x) if isinstance(x, list) else x
 
 
 class Objective(eqx.Module):
@@ -420,9 +453,11 @@ class Objective(eqx.Module):
     """
 
     scenario: Scenario
-    tunables: tuple[Tunable, ...] = eqx.field(static=True)
+    tunables: tuple[Tunable, ...] = eqx.field(static=True, converter=_list_as_tuple)
     weights: LossWeights = eqx.field(default=LossWeights(), static=True)
-    perturbations: tuple[Perturbation, ...] = eqx.field(default=(), static=True)
+    perturbations: tuple[Perturbation, ...] = eqx.field(
+        default=(), static=True, converter=_list_as_tuple
+    )
     batch: int = eqx.field(default=0, static=True)
     robust: Literal["mean", "cvar"] = eqx.field(default="mean", static=True)
     alpha: float = eqx.field(default=0.2, static=True)
@@ -432,6 +467,21 @@ class Objective(eqx.Module):
     design: Design | None = None
 
     def __check_init__(self):
+        require_instance("scenario", self.scenario, Scenario)
+        for name, items, cls in (
+            ("tunables", self.tunables, Tunable),
+            ("perturbations", self.perturbations, Perturbation),
+        ):
+            if not (isinstance(items, tuple) and all(isinstance(x, cls) for x in items)):
+                raise ScenarioError(
+                    name, f"must be a tuple of {cls.__name__}, got {one_line(items, 120)}"
+                )
+        check_concrete(self.scenario)
+        concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(self))
+        if self.tunables and concrete:
+            # what resolve_tunables refuses (a switched-off setting: a silent zero
+            # gradient) is refused here too, for tunables made for another scenario
+            resolve_tunables(self.scenario, [t.path for t in self.tunables])
         require_int("batch", self.batch, 0)
         require_seed("key", self.key)
         if not isinstance(self.weights, LossWeights):
@@ -557,6 +607,8 @@ def value(objective: Objective, theta: dict[str, jax.Array]) -> jax.Array:
     theta
         Unconstrained parameters by path (:func:`initial_theta`).
     """
+    require_instance("objective", objective, Objective)
+    _check_theta(objective, theta)
     return _value(_designed(objective), theta)
 
 
@@ -572,9 +624,11 @@ def _designed(objective: Objective) -> Objective:
     it: the programs of the loss and its gradient then take it as an input instead of
     compiling it in. Made afresh even if one is given, which may be stale (a
     ``dataclasses.replace`` of the scenario keeps it)."""
+    design, verdicts = _design_verdicts(objective.scenario)
+    raise_failed_checks(objective.scenario, verdicts)  # at the scenario's own values
     if objective._feeds_design() is not None:
         return objective
-    return dataclasses.replace(objective, design=design_of(objective.scenario, checks=False))
+    return dataclasses.replace(objective, design=design)
 
 
 #: how :func:`gradient` and :func:`tune` differentiate
@@ -721,16 +775,36 @@ def gradient(
     -------
     The loss (a scalar) and its gradient, a dict shaped like ``theta``.
     """
+    _require_tuned(objective)
     _check_theta(objective, theta)
     mode = resolve_mode(objective, mode)
     return _gradient(_for_mode(_designed(objective), mode), theta, mode)
 
 
+def _require_tuned(objective: Any) -> None:
+    require_instance("objective", objective, Objective)
+    if not objective.tunables:
+        raise ScenarioError("tunables", "the objective tunes nothing: there is no gradient to take")
+
+
 def _check_theta(objective: Objective, theta: Any) -> None:
+    """``theta``'s keys and shapes those of ``objective``'s tunables, its concrete
+    numbers finite (a NaN would reach the divergence penalty, a finite loss with a zero
+    gradient)."""
     expected = sorted(t.path for t in objective.tunables)
     if not isinstance(theta, dict) or sorted(theta) != expected:
         got = sorted(theta) if isinstance(theta, dict) else type(theta).__name__
         raise ValueError(f"`theta` must be a dict with the keys {expected}, got {got}")
+    for t in objective.tunables:
+        v = theta[t.path]
+        shape = jnp.shape(v) if eqx.is_array_like(v) and not isinstance(v, str) else None
+        expected = (t.size,) if t.transform == "cholesky" else t.shape  # as to_theta gives
+        if shape != expected:
+            raise ValueError(f"`theta[{t.path!r}]` must have shape {expected}, got {shape!r}")
+        if not jnp.issubdtype(jnp.result_type(v), jnp.floating):
+            raise ValueError(f"`theta[{t.path!r}]` must hold floats, got {jnp.result_type(v)}")
+        if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(v))):
+            raise ValueError(f"`theta[{t.path!r}]` must be finite, got {v}")
 
 
 def _fingerprint(objective: Objective) -> dict[str, str]:
@@ -867,10 +941,13 @@ def tune(
     -------
     TuneResult
     """
+    _require_tuned(objective)
     require_int("steps", steps, 1)
     require_int("patience", patience, 1, optional=True)
-    if not min_delta >= 0:
-        raise ScenarioError("min_delta", f"must be >= 0, got {min_delta!r}")
+    if isinstance(min_delta, bool) or not (isinstance(min_delta, numbers.Real) and min_delta >= 0):
+        raise ScenarioError("min_delta", f"must be a number >= 0, got {min_delta!r}")
+    if callback is not None and not callable(callback):
+        raise ScenarioError("callback", f"must be callable or None, got {callback!r}")
     requested, mode = mode, resolve_mode(objective, mode)
     optimizer = optax.adam(0.05) if optimizer is None else optimizer
     if not isinstance(optimizer, optax.GradientTransformation):
@@ -886,6 +963,8 @@ def tune(
     paths = [t.path for t in objective.tunables]
     out = None if out is None else Path(out)
     if out is not None:
+        if out.exists() and not out.is_dir():
+            raise ScenarioError("out", f"{out} is a file; name a folder")
         out.mkdir(parents=True, exist_ok=True)
         state_file = out / "state.npz"
         if resume and state_file.exists():
@@ -961,6 +1040,14 @@ def tune(
         history["params"].append(parameter_values(objective.tunables, theta))
         history["grad_norm"].append(float(gnorm))
         history["wall_s"].append(round(time.perf_counter() - t0, 3))
+        if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree_util.tree_leaves(new_theta)):
+            if bar is not None:
+                bar.close()
+            raise ScenarioError(
+                "optimizer",
+                f"step {i} made theta non-finite ({parameter_values(objective.tunables, new_theta)}): "
+                "a NaN or infinite learning rate?",
+            )
         theta, opt_state = new_theta, new_opt_state
         if out is not None:
             leaves = jax.tree_util.tree_leaves((theta, opt_state))
@@ -1068,7 +1155,10 @@ def evaluate_heldout(
         )
         for name, sc in (("default", default), ("tuned", tuned))
     }
-    assert np.array_equal(res["default"].runs["params"], res["tuned"].runs["params"])
+    # paired by run index: the same draws, though a draw relative to a tuned setting
+    # (network.F +/- 10 %) takes other values around the tuned value
+    if not np.array_equal(res["default"].runs["index"], res["tuned"].runs["index"]):
+        raise RuntimeError("the held-out runs of the two scenarios are not paired")
     out: dict[str, Any] = {"n": n, "draw_indices": [first_index, first_index + n - 1]}
     ok = {}
     for name, r in res.items():

@@ -10,7 +10,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from ._fields import one_line, require_instance
 from ._simulate import Result
+from ._sweep import SweepPlan, SweepResult
+from ._tune import TuneResult
 
 
 def _plt():
@@ -30,6 +33,39 @@ def _plt():
     return plt
 
 
+def _one_run(result: Result, name: str) -> Result:
+    """``result``, checked to be one run (a batched one has a batch axis everywhere)."""
+    require_instance(name, result, Result)
+    if np.ndim(result.t_diverged):
+        raise ValueError(
+            f"`{name}` is a batch of {np.shape(result.t_diverged)} runs; plot one of them, "
+            "e.g. jax.tree_util.tree_map(lambda a: a[0], result)"
+        )
+    return result
+
+
+def _labelled_runs(runs: Mapping[str, Result] | Result, name: str = "runs") -> dict[str, Result]:
+    """Label -> run, from such a dict or from one run (labelled ``"run"``)."""
+    if isinstance(runs, Result):
+        runs = {"run": runs}
+    if not isinstance(runs, Mapping) or not runs:
+        raise TypeError(
+            f"`{name}` must be a Result or a non-empty dict of label -> Result, got {one_line(runs, 80)}"
+        )
+    return {label: _one_run(r, f"{name}[{label!r}]") for label, r in runs.items()}
+
+
+def _sweep_runs(runs: Mapping[str, np.ndarray] | SweepResult) -> Mapping[str, np.ndarray]:
+    """``SweepResult.runs``, from it or from the ``SweepResult``."""
+    if isinstance(runs, SweepResult):
+        return runs.runs
+    if not isinstance(runs, Mapping) or "index" not in runs:
+        raise TypeError(
+            f"`runs` must be a SweepResult or its `runs` (name -> array), got {one_line(runs, 80)}"
+        )
+    return runs
+
+
 def _mark_divergence(ax, result: Result, label: str) -> None:
     t_div = float(np.asarray(result.t_diverged))
     if np.isfinite(t_div):
@@ -46,7 +82,7 @@ def _mark_divergence(ax, result: Result, label: str) -> None:
 
 
 def output_response(
-    runs: Mapping[str, Result],
+    runs: Mapping[str, Result] | Result,
     *,
     title: str = "Output response comparison",
     t_max: float | None = None,
@@ -56,13 +92,14 @@ def output_response(
     Parameters
     ----------
     runs
-        Label -> result; ``y_ref`` of the run that stays finite longest is drawn as the
-        reference model.
+        Label -> result (or one result); ``y_ref`` of the run that stays finite longest
+        is drawn as the reference model.
     title
         Figure title.
     t_max
         Right end of the time axis (default: the whole run).
     """
+    runs = _labelled_runs(runs)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(8, 4))
     # the reference from the run that stayed finite longest (a diverged run's is NaN)
@@ -97,6 +134,7 @@ def modelling_error(
     title
         Figure title.
     """
+    result = _one_run(result, "result")
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     a1.plot(result.t, result.delta1, label=r"$\Delta_1$")
@@ -117,8 +155,17 @@ def modelling_error(
     return fig
 
 
-def observer_comparison(runs: Mapping[str, Result], *, t_max: float | None = None):
-    """Tracking error ``y_ref - y`` and ``u_NN`` of several runs (e.g. both observers)."""
+def observer_comparison(runs: Mapping[str, Result] | Result, *, t_max: float | None = None):
+    """Tracking error ``y_ref - y`` and ``u_NN`` of several runs (e.g. both observers).
+
+    Parameters
+    ----------
+    runs
+        Label -> result (or one result).
+    t_max
+        Right end of the time axis (default: the whole run).
+    """
+    runs = _labelled_runs(runs)
     plt = _plt()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     for label, r in runs.items():
@@ -141,17 +188,21 @@ def observer_comparison(runs: Mapping[str, Result], *, t_max: float | None = Non
 # -- sweeps ------------------------------------------------------------------------------
 
 
-def sweep_envelope(runs: Mapping[str, np.ndarray], *, title: str = "Sweep envelope of y"):
+def sweep_envelope(
+    runs: Mapping[str, np.ndarray] | SweepResult, *, title: str = "Sweep envelope of y"
+):
     """Median and 5-95 % band of ``y`` over time, NN vs nominal, against ``y_ref``.
 
     Parameters
     ----------
     runs
-        ``SweepResult.runs`` of a sweep run with ``traces``. Diverged runs are left
-        out of the band from their divergence on (their samples are NaN).
+        A :class:`~nmp_jax.SweepResult` (or its ``runs``) of a sweep run with
+        ``traces``. Diverged runs are left out of the band from their divergence on
+        (their samples are NaN).
     title
         Figure title.
     """
+    runs = _sweep_runs(runs)
     plt = _plt()
     if "trace_t" not in runs:
         raise ValueError("the sweep has no traces; run it with `traces` set")
@@ -176,8 +227,17 @@ def sweep_envelope(runs: Mapping[str, np.ndarray], *, title: str = "Sweep envelo
     return fig
 
 
-def sweep_histogram(runs: Mapping[str, np.ndarray], *, bins: int = 40):
-    """Histograms of the RMS tracking error of the bounded runs, NN vs nominal."""
+def sweep_histogram(runs: Mapping[str, np.ndarray] | SweepResult, *, bins: int = 40):
+    """Histograms of the RMS tracking error of the bounded runs, NN vs nominal.
+
+    Parameters
+    ----------
+    runs
+        A :class:`~nmp_jax.SweepResult` (or its ``runs``).
+    bins
+        Number of bins.
+    """
+    runs = _sweep_runs(runs)
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
     data = {}
@@ -196,18 +256,36 @@ def sweep_histogram(runs: Mapping[str, np.ndarray], *, bins: int = 40):
     return fig
 
 
-def sweep_map(runs: Mapping[str, np.ndarray], grid: Sequence, *, quantity: str = "bounded_rate"):
+#: what :func:`sweep_map` can show
+MAP_QUANTITIES = ("bounded_rate", "median_rms")
+
+
+def sweep_map(
+    runs: Mapping[str, np.ndarray] | SweepResult,
+    grid: Sequence | SweepPlan | None = None,
+    *,
+    quantity: str = "bounded_rate",
+):
     """Heatmaps over a 2-D grid: where each loop holds (bounded rate or median RMS).
 
     Parameters
     ----------
     runs
-        ``SweepResult.runs``.
+        A :class:`~nmp_jax.SweepResult` (or its ``runs``).
     grid
-        ``SweepResult.plan.grids``: two ``(path, values)`` pairs.
+        ``SweepResult.plan.grids``, two ``(path, values)`` pairs, or the plan (default:
+        the grids of ``runs``, when it is a ``SweepResult``).
     quantity
         ``"bounded_rate"`` or ``"median_rms"``.
     """
+    if grid is None and isinstance(runs, SweepResult):
+        grid = runs.plan.grids
+    grid = grid.grids if isinstance(grid, SweepPlan) else grid
+    if grid is None:
+        raise TypeError("`grid` is needed when `runs` is not a SweepResult: give plan.grids")
+    if quantity not in MAP_QUANTITIES:
+        raise ValueError(f"`quantity` must be one of {MAP_QUANTITIES}, got {quantity!r}")
+    runs = _sweep_runs(runs)
     plt = _plt()
     if len(grid) != 2:
         raise ValueError(f"a map needs a 2-D grid, this sweep has {len(grid)} grid axes")
@@ -250,8 +328,21 @@ def _edges(v) -> np.ndarray:
 # -- tuning ------------------------------------------------------------------------------
 
 
-def tuning_loss(history: Mapping[str, list], *, title: str = "Training loss"):
-    """The loss against the optimiser step."""
+def tuning_loss(history: Mapping[str, list] | TuneResult, *, title: str = "Training loss"):
+    """The loss against the optimiser step.
+
+    Parameters
+    ----------
+    history
+        A :class:`~nmp_jax.TuneResult` or its ``history`` (``history.json``).
+    title
+        Figure title.
+    """
+    history = history.history if isinstance(history, TuneResult) else history
+    if not isinstance(history, Mapping) or "loss" not in history:
+        raise TypeError(
+            f"`history` must be a TuneResult or its history (with 'loss'), got {one_line(history, 80)}"
+        )
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(np.arange(len(history["loss"])), history["loss"], marker=".")

@@ -570,3 +570,116 @@ def program_primitives(fn: Callable, *args) -> dict[str, set[str]]:
         for e in top.eqns
         if "jaxpr" in e.params and "name" in e.params
     }
+
+
+# --------------------------------------------------------------------------------------
+# Bad input through the Python API (found by a review in session 19): what a researcher
+# may pass from a notebook. Each is ``(name, call, exception, key)``: ``key`` is the
+# ScenarioError's key, or for another exception the argument its message names in
+# backticks. A call here never compiles a simulation (refused before that).
+# --------------------------------------------------------------------------------------
+
+_R = dataclasses.replace
+_SC = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+
+
+def _net(**kw) -> nj.Scenario:
+    return _R(_SC, network=_R(_SC.network, **kw))
+
+
+def _sub(section: str, **kw) -> nj.Scenario:
+    return _R(_SC, **{section: _R(getattr(_SC, section), **kw)})
+
+
+def _objective(sc: nj.Scenario = _SC, names=("F",), **kw) -> nj.Objective:
+    sc, tun = nj.resolve_tunables(sc, list(names))
+    return nj.Objective(sc, tuple(tun), **kw)
+
+
+_P = nj.Perturbation("plant.z1_z1", relative=0.1)
+_THETA_F = {"network.F": np.log(10.0)}
+
+BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
+    # static settings: an array there broke every later nj.run of the process
+    ("t1-array", lambda: nj.SimulationConfig(t1=jax.numpy.asarray(0.2)), ValueError, "t1"),
+    ("rtol-negative", lambda: nj.SimulationConfig(rtol=-1.0), ValueError, "rtol"),
+    ("adaptive-int", lambda: nj.SimulationConfig(solver="tsit5", adaptive=1), ValueError,
+     "adaptive"),
+    ("sample-period-0", lambda: nj.Scenario(sample_period=0), nj.ScenarioError,
+     "simulation.sample_period"),
+    ("sample-period-array", lambda: nj.Scenario(sample_period=jax.numpy.asarray(0.01)),
+     nj.ScenarioError, "simulation.sample_period"),
+    ("hidden-float", lambda: nj.NetworkConfig(hidden=2.5), nj.ScenarioError, "network.hidden"),
+    ("hidden-negative", lambda: nj.NetworkConfig(hidden=-2), nj.ScenarioError, "network.hidden"),
+    ("window-float", lambda: nj.NetworkConfig(window=3.0), nj.ScenarioError, "network.window"),
+    ("enabled-text", lambda: nj.NetworkConfig(enabled="no"), nj.ScenarioError, "network.enabled"),
+    ("xi-power-float", lambda: nj.CDC2002Plant(xi_power_z1=1.5), ValueError, "xi_power_z1"),
+    ("section-type", lambda: nj.Scenario(plant="cdc"), TypeError, "plant"),
+    ("run-a-dict", lambda: nj.run({"network": {}}), TypeError, "scenario"),
+    ("simulate-config-dict", lambda: nj.simulate(nj.build(_SC), {"t1": 1.0}), TypeError, "config"),
+    # values the loader refuses, made in Python: they ran silently
+    ("F-negative", lambda: nj.run(_net(F=-1.0)), nj.ScenarioError, "network.F"),
+    ("F-nan", lambda: nj.run(_net(F=float("nan"))), nj.ScenarioError, "network.F"),
+    ("F-list", lambda: nj.run(_net(F=[10.0, 10.0])), nj.ScenarioError, "network.F"),
+    ("F-vector", lambda: nj.run(_net(F=jax.numpy.ones(2))), nj.ScenarioError, "network.F"),
+    ("F-text", lambda: nj.run(_net(F="10")), nj.ScenarioError, "network.F"),
+    ("slope-0", lambda: nj.run(_net(slope=0.0)), nj.ScenarioError, "network.slope"),
+    ("init-seed-float", lambda: nj.run(_net(init_seed=1.5)), nj.ScenarioError,
+     "network.init_seed"),
+    ("weights-too-many", lambda: nj.run(_net(hidden=10**6)), nj.ScenarioError, "network.hidden"),
+    ("speed-1", lambda: nj.run(_sub("observer", speed=1.0)), nj.ScenarioError, "observer.speed"),
+    ("noise-std-negative", lambda: nj.run(_sub("disturbance", noise_std=-0.1)),
+     nj.ScenarioError, "disturbance.noise_std"),
+    ("saturation-negative", lambda: nj.run(_sub("disturbance", saturation=-1.0)),
+     nj.ScenarioError, "disturbance.saturation"),
+    ("period-0", lambda: nj.run(_sub("command", period=0.0)), nj.ScenarioError, "command.period"),
+    ("amplitude-nan", lambda: nj.run(_sub("command", amplitude=float("nan"))), nj.ScenarioError,
+     "command.amplitude"),
+    ("plant-x0-nan", lambda: nj.run(_R(_SC, plant_x0=np.array([np.nan, 0.0, 0.0]))),
+     nj.ScenarioError, "plant_x0"),
+    ("lqr-Q-shape", lambda: nj.run(_sub("compensator", lqr_Q=np.eye(2))), nj.ScenarioError,
+     "compensator.lqr_Q"),
+    ("compensator-A-alone", lambda: nj.run(_sub("compensator", A=np.eye(3))), nj.ScenarioError,
+     "compensator"),
+    ("fault-coefficient", lambda: nj.run(_sub("fault", coefficient="nope")), nj.ScenarioError,
+     "fault.coefficient"),
+    ("model-relative-degree", lambda: nj.run(_R(_SC, model=nj.DesignModel(
+        F0=[[1.0]], g0=[1.0], h0=[-1.0], a=[-1.0, -2.0], b=1.0))), nj.ScenarioError, "model"),
+    ("model-b-0", lambda: nj.run(_R(_SC, model=_R(_SC.model, b=jax.numpy.asarray(0.0)))),
+     nj.ScenarioError, "model.b"),
+    ("design-of-another", lambda: nj.build(_SC, design=nj.design_of(nj.nominal_scenario(_SC))),
+     nj.ScenarioError, "design"),
+    ("observer-speed-vector", lambda: nj.design(model=_SC.model, controller=_SC.controller,
+                                                observer_speed=[3.0, 3.0]), ValueError,
+     "observer_speed"),
+    # tuning
+    ("params-a-string", lambda: nj.resolve_tunables(_SC, "FG"), nj.ScenarioError, "params"),
+    ("tunables-names", lambda: nj.Objective(_SC, ["network.F"]), nj.ScenarioError, "tunables"),
+    ("tunable-switched-off", lambda: nj.Objective(
+        _sub("compensator", enabled=False), tuple(nj.resolve_tunables(_SC, ["lqr_R"])[1])),
+     nj.ScenarioError, "compensator.lqr_R"),
+    ("Q-not-pd-tuned", lambda: nj.resolve_tunables(_R(_SC, Q=-np.eye(6)), ["Q"]),
+     nj.ScenarioError, "Q"),
+    ("theta-nan", lambda: nj.gradient(_objective(), {"network.F": np.nan}), ValueError, "theta"),
+    ("theta-shape", lambda: nj.value(_objective(), {"network.F": np.ones(2)}), ValueError,
+     "theta"),
+    ("theta-int", lambda: nj.value(_objective(), {"network.F": 2}), ValueError, "theta"),
+    ("apply-theta-list", lambda: nj.apply_theta(_SC, nj.resolve_tunables(_SC, ["F"])[1], [0.0]),
+     nj.ScenarioError, "theta"),
+    ("min-delta-text", lambda: nj.tune(_objective(), min_delta="0"), nj.ScenarioError,
+     "min_delta"),
+    ("callback-not-callable", lambda: nj.tune(_objective(), callback=1), nj.ScenarioError,
+     "callback"),
+    ("tune-nothing", lambda: nj.gradient(nj.Objective(_SC, ()), {}), nj.ScenarioError,
+     "tunables"),
+    ("tune-a-scenario", lambda: nj.tune(_SC), TypeError, "objective"),
+    # sweeps
+    ("one-perturbation", lambda: nj.sweep(_SC, _P, 2), nj.ScenarioError, "perturbations"),
+    ("n-float", lambda: nj.sweep(_SC, [_P], 2.5), nj.ScenarioError, "n"),
+    ("no-devices", lambda: nj.sweep(_SC, [_P], 2, devices=[]), nj.ScenarioError, "devices"),
+    ("sweep-bad-base", lambda: nj.sweep(_sub("observer", speed=-1.0), [_P], 2),
+     nj.ScenarioError, "observer.speed"),
+    ("integer-draw-float", lambda: nj.sweep(
+        _SC, [nj.Perturbation("network.init_seed", low=0.5, high=3.7)], 2), nj.ScenarioError,
+     "perturbation 'network.init_seed'.low"),
+]  # fmt: skip

@@ -28,6 +28,7 @@ import pytest
 from helpers import (
     BAD_CONTROLLERS,
     BAD_DICTS,
+    BAD_PYTHON,
     INF,
     MALFORMED_TOML,
     UNSTABLE_COMP,
@@ -152,7 +153,7 @@ CLI_BAD_SWEEPS = [
     ("hidden-text", "[[perturbation]]\npath = 'network.hidden'\nkind = 'structural'\nvalues = ['a']\n", ".values: must be an integer, got 'a'"),
     ("hidden-zero", "[[perturbation]]\npath = 'network.hidden'\nkind = 'structural'\nvalues = [0]\n", "reaches 0, but network.hidden: must be >= 1"),
     ("enabled-text", "[[perturbation]]\npath = 'compensator.enabled'\nkind = 'structural'\nvalues = ['no']\n", ".values: must be true or false"),
-    ("window-below-order", "[[perturbation]]\npath = 'network.window'\nkind = 'structural'\nvalues = [1]\n", "variant network.window = 1: `window`"),
+    ("window-below-order", "[[perturbation]]\npath = 'network.window'\nkind = 'structural'\nvalues = [1]\n", "variant network.window = 1: network.window: window n1=1"),
     ("F-negative", "[[perturbation]]\npath = 'network.F'\nlow = -10.0\nhigh = -1.0\n", "reaches -10.0, but network.F: adaptation gain must be > 0"),
     ("F-relative-past-zero", "[[perturbation]]\npath = 'network.F'\nrelative = 1.5\n", "reaches -5.0"),
     ("speed-negative", "[[perturbation]]\npath = 'observer.speed'\nlow = -1.0\nhigh = 0.5\n", "observer.speed: must be > 0"),
@@ -809,6 +810,7 @@ def test_readme_reliability_figures():
         "bad scenarios": len(CLI_BAD) + len(MALFORMED_TOML),
         "bad arguments": len(CLI_BAD_ARGS),
         "bad sweep files": len(CLI_BAD_SWEEPS),
+        "bad Python calls": len(BAD_PYTHON),
         "fuzzed files": sum(FUZZ_EXAMPLES.values()),
         "property-test cases": sum(PROPERTY_EXAMPLES.values()),
         "sweep runs": FAULT_RUNS,
@@ -817,3 +819,59 @@ def test_readme_reliability_figures():
         m = re.search(rf"\*\*([\d,]+)\*\* {name}", section)
         assert m, f"README's Reliability section lacks '**N** {name}'"
         assert int(m.group(1).replace(",", "")) == n, name
+
+
+@pytest.mark.parametrize(
+    "name,call,exception,key", BAD_PYTHON, ids=[case[0] for case in BAD_PYTHON]
+)
+def test_python_api_names_the_bad_argument(name, call, exception, key):
+    # before session 19 these gave a JAX error from deep inside, an AttributeError, a
+    # bare assertion, or ran silently (the loader refuses each in a file)
+    with pytest.raises(exception) as info:
+        call()
+    if isinstance(info.value, nj.ScenarioError):
+        assert info.value.key == key, str(info.value)
+    else:
+        assert f"`{key}" in str(info.value), str(info.value)  # `theta` or `theta['F']`
+    assert "\n" not in str(info.value).strip()
+
+
+def test_a_traced_nan_input_is_not_counted_in_the_statistics():
+    # under jit the NaN is not refused (it is traced): the run diverges at once and its
+    # statistics cover the finite part only, which is empty (they were NaN, from the
+    # non-finite first sample)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+    r = jax.jit(lambda x0: nj.run(dataclasses.replace(sc, plant_x0=x0)))(
+        jnp.array([jnp.nan, 0.0, 0.0])
+    )
+    assert r.status_name == "diverged" and float(r.t_diverged) <= 0.2
+    m = r.metrics
+    assert int(m.count) == 0 and float(m.sum_e2) == 0.0 and float(m.max_abs_u) == 0.0
+    assert float(nj.tracking_rms(r)) == 0.0
+
+
+def test_plots_take_the_result_objects_and_name_a_wrong_argument():
+    from nmp_jax import plots
+
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+    r = nj.run(sc)
+    fig = plots.output_response(r)  # one run, as well as a dict of them
+    np.testing.assert_array_equal(fig.axes[0].lines[2].get_ydata(), np.asarray(r.y))
+    assert plots.observer_comparison(r).axes and plots.modelling_error(r).axes
+    for bad in ({}, [r], {"a": "run"}):
+        with pytest.raises(TypeError, match="`runs"):
+            plots.output_response(bad)
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), r)
+    with pytest.raises(ValueError, match="batch"):
+        plots.modelling_error(batch)
+    res = nj.sweep(sc, [nj.Perturbation("plant.z1_z1", relative=0.1)], 2, progress=False)
+    fig = plots.sweep_histogram(res)  # the SweepResult, as well as its runs
+    assert sum(p.get_height() for p in fig.axes[0].patches) == 4  # 2 runs, 2 loops
+    with pytest.raises(ValueError, match="`quantity`"):
+        plots.sweep_map(res, quantity="foo")
+    with pytest.raises(TypeError, match="`runs`"):
+        plots.sweep_histogram([1, 2])
+    result = nj.TuneResult(sc, {}, {"loss": [3.0, 2.0, 1.0]}, (), {}, sc, 2)
+    np.testing.assert_array_equal(plots.tuning_loss(result).axes[0].lines[0].get_ydata(), [3, 2, 1])
+    with pytest.raises(TypeError, match="`history`"):
+        plots.tuning_loss({})

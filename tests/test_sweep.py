@@ -456,3 +456,23 @@ def test_perturbations_of_array_and_traced_numbers_are_still_taken():
     low = Perturbation("command.period", "uniform", low=jax.numpy.asarray(-1.0), high=2.0)
     with pytest.raises(nj.ScenarioError, match="reaches -1.0, but command.period: must be > 0"):
         make_plan(sc, [low], 2)
+
+
+def test_a_vector_setting_is_drawn_and_summarised_entry_by_entry():
+    # a draw of a vector setting ran every run and then failed in the summary (a column
+    # of `params` per setting held a vector)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2), plant_x0=np.array([0.1, -0.2, 0.0]))
+    res = sweep(sc, [Perturbation("plant_x0", relative=0.5)], 3, 0, progress=False)
+    assert res.plan.param_names == ("plant_x0[0]", "plant_x0[1]", "plant_x0[2]")
+    p = res.runs["params"]
+    assert p.shape == (3, 3)
+    np.testing.assert_array_less(np.abs(p[:, :2] / [0.1, -0.2] - 1), 0.5 + 1e-12)
+    assert np.all(p[:, 2] == 0) and len(set(p[:, 0])) == 3  # zero stays zero
+    # each row is the initial state its run started from: single runs from it agree
+    for i in range(3):
+        r = nj.run(dataclasses.replace(sc, plant_x0=p[i]))
+        np.testing.assert_allclose(res.runs["nn_rms_error"][i], nj.tracking_rms(r), rtol=1e-10)
+    worst = res.summary["worst_bounded_nn"][0]  # the worst run, with its draws by entry
+    np.testing.assert_allclose(
+        [worst[f"plant_x0[{j}]"] for j in range(3)], p[worst["run"]], rtol=1e-15
+    )

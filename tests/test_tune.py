@@ -319,6 +319,38 @@ def test_robust_batch_and_heldout_are_disjoint():
     assert ev["n"] == 4 and ev["draw_indices"] == [4, 7]
 
 
+def test_heldout_pairs_runs_whose_draws_are_around_a_tuned_setting():
+    # a draw relative to a tuned setting takes other values in the two scenarios, so the
+    # comparison pairs the runs by index (it asserted equal drawn values, and failed)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.5))
+    tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0, float))
+    perts = [Perturbation("network.F", relative=0.1)]
+    ev = evaluate_heldout(sc, tuned, perts, 2, first_index=10)
+    drawn = {
+        name: nj.sweep(s, perts, 2, 0, first_index=10, progress=False).runs["params"][:, 0]
+        for name, s in (("default", sc), ("tuned", tuned))
+    }
+    # the same draw scales both gains: run by run, the tuned F is twice the default's
+    np.testing.assert_allclose(drawn["tuned"], 2 * drawn["default"], rtol=1e-12)
+    # the statistics are those of single runs at the drawn gains
+    for name, s in (("default", sc), ("tuned", tuned)):
+        at = lambda F, s=s: eqx.tree_at(lambda x: x.network.F, s, jnp.asarray(F, float))
+        rms = [float(nj.tracking_rms(nj.run(at(F)))) for F in drawn[name]]
+        assert ev[name]["bounded"] == 2
+        np.testing.assert_allclose(ev[name]["rms_error_median"], np.median(rms), rtol=1e-10)
+
+
+def test_tune_names_the_optimizer_when_theta_turns_non_finite(tmp_path):
+    # a NaN learning rate made theta NaN, and the loss the finite divergence penalty with
+    # a zero gradient: tuning went on silently
+    sc, tun = resolve_tunables(nj.Scenario(simulation=nj.SimulationConfig(t1=0.2)), ["F"])
+    objective = Objective(sc, tuple(tun))
+    with pytest.raises(nj.ScenarioError) as info:
+        tune(objective, steps=3, optimizer=optax.adam(float("nan")), out=tmp_path, progress=False)
+    assert info.value.key == "optimizer" and "step 0" in str(info.value)
+    assert not (tmp_path / "state.npz").exists()  # no step was taken, none is saved
+
+
 @pytest.mark.slow
 def test_cvar_tail_gradient_equals_jax_derivative_through_sort():
     # JAX's derivative of the whole batch's CVaR (through `jnp.sort`): two more compiles
