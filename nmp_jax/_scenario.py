@@ -934,8 +934,9 @@ def check_concrete(scenario: Scenario) -> None:
         len(explicit) in (0, 4),
         f"explicit matrices need all of A, B, c, d; got only {explicit}",
     )
-    ref = jax.eval_shape(reference_model, scenario.model, scenario.controller)
-    _shape_checks(scenario, ref.Abar.shape[0], ref.Cbar.shape[0])
+    # Abar of (4) is (m + nc) square; z of (20) is [y_l - y; x_cl - xc]
+    nc = scenario.controller.order
+    _shape_checks(scenario, model.order + nc, 1 + nc)
     lqr_Q = scenario.compensator.lqr_Q
     if cfg.enabled and lqr_Q is not None and not isinstance(lqr_Q, jax.core.Tracer):
         Ql = np.asarray(lqr_Q)
