@@ -55,6 +55,8 @@ class Status(enum.IntEnum):
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
 MAX_SAMPLES = 2**31 - 1
+#: the most samples a Result saves: a typo in t1 would otherwise exhaust memory
+MAX_SAVED = 10**7
 #: checkpointing schemes of :class:`SimulationConfig`
 CHECKPOINTING = ("blocks", "treeverse")
 #: SimulationConfig's static numbers and counts, checked as such (``static_problem``)
@@ -185,6 +187,13 @@ class SimulationConfig(eqx.Module):
         if K % self.save_every:
             raise ValueError(
                 f"`save_every`={self.save_every} must divide the number of samples {K}."
+            )
+        if K // self.save_every > MAX_SAVED:
+            # a saved sample of the example is 25 float64 numbers: 10^7 of them are 2 GB
+            raise ValueError(
+                f"`save_every`={self.save_every} saves {K // self.save_every} of the {K} "
+                f"samples, more than {MAX_SAVED} (about 200 bytes each); raise it (the "
+                "statistics still cover every sample)."
             )
         return K
 
