@@ -1017,10 +1017,10 @@ def raise_failed_checks(scenario: Scenario, checks: list[tuple[Array, str]]) -> 
 
 
 def validate(scenario: Scenario) -> None:
-    """Check the design conditions eagerly, raising :class:`ScenarioError` naming keys.
-
-    Abar Hurwitz (the controller stabilises the design model), ``Q`` positive definite,
-    ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
+    """Check a scenario eagerly, raising :class:`ScenarioError` naming keys: its values
+    and structure (:func:`check_concrete`, as :func:`run` does), and the design
+    conditions: Abar Hurwitz (the controller stabilises the design model), ``Q``
+    positive definite, ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
 
     Parameters
     ----------

@@ -821,6 +821,7 @@ def test_readme_reliability_figures():
         assert int(m.group(1).replace(",", "")) == n, name
 
 
+@pytest.mark.filterwarnings("ignore:A JAX array is being set as static")  # as they are
 @pytest.mark.parametrize(
     "name,call,exception,key", BAD_PYTHON, ids=[case[0] for case in BAD_PYTHON]
 )
