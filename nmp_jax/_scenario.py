@@ -530,7 +530,7 @@ _SEED = (lambda v: 0 <= v < 2**31, "must lie in [0, 2**31)")
 BOUNDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "command.period": _POSITIVE,
     "plant.xi_u": (lambda v: v != 0, "the input gain must be nonzero"),
-    "model.b": (lambda v: v != 0, "the design model's input gain must be nonzero"),
+    "model.b": (lambda v: v != 0, "the model's input gain b must be nonzero"),
     "network.F": (_POSITIVE[0], "adaptation gain must be > 0"),
     "network.G": (_POSITIVE[0], "adaptation gain must be > 0"),
     "network.k": (_NON_NEGATIVE[0], "sigma-modification gain must be >= 0"),
@@ -725,21 +725,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
             val.shape == (q,),
             f"must have {q} entries to match F0, got {val.shape[0]}",
         )
-    _require("model.b", md.get("b", 1.0) != 0, "the model's input gain b must be nonzero")
     model = DesignModel(
         F0=F0, g0=md.get("g0", d.g0), h0=md.get("h0", d.h0), a=md.get("a", d.a), b=md.get("b", d.b)
-    )
-    _require(
-        "model.a",
-        model.relative_degree == plant.relative_degree,
-        f"relative degree r={model.relative_degree} (len(a)) must equal the plant's "
-        f"r={plant.relative_degree}",
-    )
-    _require(
-        "model.F0",
-        model.order <= plant.order,
-        f"model order m={model.order} exceeds the plant's n={plant.order}",
-    )
+    )  # b != 0 (BOUNDS), r and m against the plant's: check_concrete
 
     # -- controller
     tf_keys = {"num", "den"} & ct.keys()
@@ -885,15 +873,15 @@ def check_concrete(scenario: Scenario) -> None:
             raise ScenarioError(name, f"{bad[1]}, got {bad[0]}")
     plant, model, network = scenario.plant, scenario.model, scenario.network
     _require(
-        "model",
+        "model.a",
         model.relative_degree == plant.relative_degree,
-        f"has relative degree {model.relative_degree} but the plant has "
-        f"{plant.relative_degree}; the method needs them equal",
+        f"relative degree r={model.relative_degree} (len(a)) must equal the plant's "
+        f"r={plant.relative_degree}",
     )
     _require(
-        "model",
+        "model.F0",
         model.order <= plant.order,
-        f"order {model.order} exceeds the plant's {plant.order}",
+        f"model order m={model.order} exceeds the plant's n={plant.order}",
     )
     _require(
         "network.window",

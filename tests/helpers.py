@@ -647,7 +647,7 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
     ("fault-coefficient", lambda: nj.run(_sub("fault", coefficient="nope")), nj.ScenarioError,
      "fault.coefficient"),
     ("model-relative-degree", lambda: nj.run(_R(_SC, model=nj.DesignModel(
-        F0=[[1.0]], g0=[1.0], h0=[-1.0], a=[-1.0, -2.0], b=1.0))), nj.ScenarioError, "model"),
+        F0=[[1.0]], g0=[1.0], h0=[-1.0], a=[-1.0, -2.0], b=1.0))), nj.ScenarioError, "model.a"),
     ("model-b-0", lambda: nj.run(_R(_SC, model=_R(_SC.model, b=jax.numpy.asarray(0.0)))),
      nj.ScenarioError, "model.b"),
     ("design-of-another", lambda: nj.build(_SC, design=nj.design_of(nj.nominal_scenario(_SC))),
