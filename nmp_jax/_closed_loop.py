@@ -542,6 +542,8 @@ def assemble(
     ):  # fmt: skip
         if value is not None or name in ("M0", "N0"):
             require_instance(name, value, cls)
+    if isinstance(delay_steps, float) and delay_steps.is_integer():
+        delay_steps = int(delay_steps)  # 20.0, as a ratio gives it
     for name, value, kind in (
         ("sample_period", sample_period, "number"), ("delay_steps", delay_steps, "integer"),
         ("window", window, "integer"), ("network_enabled", network_enabled, "bool"),

@@ -79,7 +79,8 @@ def one_line(value: Any, width: int = 80) -> str:
 
 def static_problem(value: Any, kind: str = "number") -> str | None:
     """What is wrong with ``value`` as a static setting of ``kind`` (``"number"``: a
-    finite real > 0; ``"integer"``: an integer >= 1; ``"bool"``), or ``None``. Static
+    finite real > 0; ``"non-negative"``: a finite real >= 0; ``"integer"``: an integer
+    >= 1; ``"bool"``), or ``None``. Static
     settings are hashed into the key of the compiled program, so an array there fails
     inside ``jit`` (and leaves the cache broken); a Python or NumPy scalar is needed."""
     is_bool = isinstance(value, bool | np.bool_)
@@ -93,11 +94,11 @@ def static_problem(value: Any, kind: str = "number") -> str | None:
         return f"must be {what}, got {value!r}"
     if kind == "integer":
         return None if value >= 1 else f"must be an integer >= 1, got {value!r}"
-    return (
-        None
-        if math.isfinite(value) and value > 0
-        else f"must be a finite number > 0, got {value!r}"
-    )
+    if kind == "non-negative":
+        ok, what = math.isfinite(value) and value >= 0, ">= 0"
+    else:
+        ok, what = math.isfinite(value) and value > 0, "> 0"
+    return None if ok else f"must be a finite number {what}, got {value!r}"
 
 
 def finite_or_none(x: Any) -> Any:

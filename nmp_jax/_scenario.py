@@ -27,7 +27,7 @@ from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
 from ._disturbance import Disturbance
-from ._fields import numeric, require_instance, static_problem, strongly_typed
+from ._fields import numeric, one_line, require_instance, static_problem, strongly_typed
 from ._linear import eigenvalues
 from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
@@ -403,7 +403,7 @@ def build(
         ``scenario``'s (default: ``design_of(scenario, checks=checks)``).
     """
     require_instance("scenario", scenario, Scenario)
-    check_concrete(scenario)
+    check_concrete(scenario, network_enabled=network_enabled)
     if design is None:
         design = design_of(scenario, checks=checks)
     else:
@@ -465,7 +465,7 @@ def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
         kept; :func:`nominal_scenario` gives the nominal loop).
     """
     require_instance("scenario", scenario, Scenario)
-    check_concrete(scenario)
+    check_concrete(scenario, network_enabled=network_enabled)
     d, verdicts = _design_verdicts(scenario)
     raise_failed_checks(scenario, verdicts)  # with the key, where they are concrete
     return _run(scenario, checked(d, verdicts), network_enabled)
@@ -827,35 +827,77 @@ def _plant_coefficients(plant: AbstractPlant) -> tuple[str, ...]:
     return tuple(
         f.name
         for f in dataclasses.fields(plant)
-        if not f.metadata.get("static", False) and eqx.is_array(getattr(plant, f.name, None))
+        if not f.metadata.get("static", False) and _is_number(getattr(plant, f.name, None))
     )
 
 
-def check_concrete(scenario: Scenario) -> None:
+def _is_number(v: Any) -> bool:
+    """An array or a Python real (not a bool): a leaf that a fault can set."""
+    return eqx.is_array(v) or (isinstance(v, int | float) and not isinstance(v, bool))
+
+
+def unused_because(
+    scenario: Scenario, path: str, *, network_enabled: bool | None = None
+) -> str | None:
+    """Why the loop of ``scenario`` never reads the numeric setting ``path``, or
+    ``None``; ``network_enabled`` overrides ``network.enabled`` (as in :func:`run`)."""
+    net_on = scenario.network.enabled if network_enabled is None else network_enabled
+    cfg = scenario.compensator
+    if path == "observer.speed" and scenario.observer.K is not None:
+        return "the scenario gives an explicit observer.K"
+    if path.startswith("compensator.") and not cfg.enabled:
+        return "the compensator is off"
+    if (
+        path in ("compensator.lqr_R", "compensator.ltr_q", "compensator.lqr_Q")
+        and cfg.A is not None
+    ):
+        return "the compensator's matrices are given explicitly"
+    if path in ("network.F", "network.G", "network.k", "network.bias", "network.slope"):
+        return None if net_on else "the network is off"
+    if path in ("network.init_scale", "network.init_seed") and scenario.network.N0 is not None:
+        return "the scenario gives N0 explicitly"
+    return None
+
+
+def check_concrete(scenario: Scenario, *, network_enabled: bool | None = None) -> None:
     """Raise :class:`ScenarioError` naming the setting for what the loader refuses in a
     scenario made in Python: a number that is NaN, infinite (but for
-    ``_MAY_BE_INFINITE``) or outside :data:`BOUNDS`, a list or a string where a number
-    goes, a vector for a scalar setting, a structure that does not fit (window, weights,
-    compensator matrices, fault coefficient, relative degrees) and sizes that would
-    exhaust memory. Traced numbers are skipped: a sweep checks its draws' reach in
-    ``make_plan``, and ``jit`` or ``vmap`` callers check theirs before tracing."""
-    # a plant of the user's own may hold other leaves (functions, keys, lists of layers)
-    own_plant = not isinstance(scenario.plant, CDC2002Plant | LinearNormalFormPlant)
+    ``_MAY_BE_INFINITE``) or outside :data:`BOUNDS`, a string where a number goes, a
+    list or a vector for a scalar setting, a structure that does not fit (window,
+    weights, compensator matrices, fault coefficient, relative degrees) and sizes that
+    would exhaust memory. A setting the loop never reads (:func:`unused_because`) is not
+    checked; a plant of the user's own (not one of the two built-in classes) only for
+    NaN. Traced numbers are skipped: a sweep checks its draws' reach in ``make_plan``,
+    and ``jit`` or ``vmap`` callers check theirs before tracing.
+
+    Parameters
+    ----------
+    scenario
+        The scenario.
+    network_enabled
+        An override of ``network.enabled``, as :func:`run` and :func:`build` take.
+    """
+    # a plant of the user's own may hold other leaves (functions, keys, inf limits)
+    own_plant = type(scenario.plant) not in (CDC2002Plant, LinearNormalFormPlant)
     for path, leaf in jax.tree_util.tree_leaves_with_path(scenario):
-        name = ".".join(str(getattr(k, "name", getattr(k, "idx", k))) for k in path)
         if isinstance(leaf, jax.core.Tracer):
             continue
+        attrs = [k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey)]
+        name = ".".join(attrs)  # the setting (a list's entries are its leaves)
         if own_plant and path[0].name == "plant":
-            if not (eqx.is_array(leaf) and jnp.issubdtype(leaf.dtype, jnp.floating)):
-                continue
-        elif not all(isinstance(k, jax.tree_util.GetAttrKey) for k in path):
-            top = ".".join(k.name for k in path if isinstance(k, jax.tree_util.GetAttrKey))
-            raise ScenarioError(top, "must be a number or an array, not a list or tuple")
-        elif isinstance(leaf, str) or not eqx.is_array_like(leaf):
-            raise ScenarioError(name, f"must be a number or an array, got {leaf!r}")
+            floats = eqx.is_array(leaf) and jnp.issubdtype(leaf.dtype, jnp.floating)
+            if floats and np.isnan(np.asarray(leaf)).any():
+                raise ScenarioError(name, "must not be NaN")
+            continue
+        if unused_because(scenario, name, network_enabled=network_enabled):
+            continue
+        in_list = len(attrs) < len(path)
+        if isinstance(leaf, str) or not eqx.is_array_like(leaf):
+            raise ScenarioError(name, f"must be a number or an array, got {one_line(leaf)}")
         a = np.asarray(leaf)
-        if name in _SCALARS and a.shape != ():
-            raise ScenarioError(name, f"must be a scalar, got shape {a.shape}")
+        if name in _SCALARS and (in_list or a.shape != ()):
+            got = "a list" if in_list else f"shape {a.shape}"
+            raise ScenarioError(name, f"must be a scalar, got {got}")
         if name in _INTEGERS and a.dtype.kind not in "iu":
             raise ScenarioError(name, f"must be an integer, got {leaf!r}")
         if a.dtype.kind == "f":
@@ -926,7 +968,8 @@ def check_concrete(scenario: Scenario) -> None:
     nc = scenario.controller.order
     _shape_checks(scenario, model.order + nc, 1 + nc)
     lqr_Q = scenario.compensator.lqr_Q
-    if cfg.enabled and lqr_Q is not None and not isinstance(lqr_Q, jax.core.Tracer):
+    unused = unused_because(scenario, "compensator.lqr_Q")
+    if not unused and lqr_Q is not None and not isinstance(lqr_Q, jax.core.Tracer):
         Ql = np.asarray(lqr_Q)
         _require(
             "compensator.lqr_Q",
@@ -947,39 +990,45 @@ def _shape_checks(scenario: Scenario, nx: int, nz: int) -> None:
     """Shapes of the optional matrices, for an error dynamics of size nx with nz outputs."""
     cfg = scenario.compensator
     if cfg.enabled and cfg.A is not None:
-        nd = cfg.A.shape[0]
-        _require("compensator.A", cfg.A.shape == (nd, nd), f"must be square, got {cfg.A.shape}")
+        nd = np.shape(cfg.A)[0]
+        _require(
+            "compensator.A", np.shape(cfg.A) == (nd, nd), f"must be square, got {np.shape(cfg.A)}"
+        )
         _require(
             "compensator.B",
-            cfg.B.shape == (nd, nz),
-            f"must have shape ({nd}, {nz}), got {cfg.B.shape}",
+            np.shape(cfg.B) == (nd, nz),
+            f"must have shape ({nd}, {nz}), got {np.shape(cfg.B)}",
         )
         _require(
-            "compensator.c", cfg.c.shape == (nd,), f"must have {nd} entries, got {cfg.c.shape[0]}"
+            "compensator.c",
+            np.shape(cfg.c) == (nd,),
+            f"must have {nd} entries, got {np.size(cfg.c)}",
         )
         _require(
-            "compensator.d", cfg.d.shape == (nz,), f"must have {nz} entries, got {cfg.d.shape[0]}"
+            "compensator.d",
+            np.shape(cfg.d) == (nz,),
+            f"must have {nz} entries, got {np.size(cfg.d)}",
         )
     if cfg.enabled and cfg.lqr_Q is not None:
         _require(
             "compensator.lqr_Q",
-            cfg.lqr_Q.shape == (nx, nx),
-            f"must have shape ({nx}, {nx}), got {cfg.lqr_Q.shape}",
+            np.shape(cfg.lqr_Q) == (nx, nx),
+            f"must have shape ({nx}, {nx}), got {np.shape(cfg.lqr_Q)}",
         )
-    nd = 0 if not cfg.enabled else (nx if cfg.A is None else cfg.A.shape[0])
+    nd = 0 if not cfg.enabled else (nx if cfg.A is None else np.shape(cfg.A)[0])
     ne = nx + nd
     if scenario.Q is not None:
         _require(
             "lyapunov.Q",
-            scenario.Q.shape == (ne, ne),
-            f"must have shape ({ne}, {ne}), got {scenario.Q.shape}",
+            np.shape(scenario.Q) == (ne, ne),
+            f"must have shape ({ne}, {ne}), got {np.shape(scenario.Q)}",
         )
     if scenario.observer.K is not None:
         nzo = nz + nd
         _require(
             "observer.K",
-            scenario.observer.K.shape == (ne, nzo),
-            f"must have shape ({ne}, {nzo}), got {scenario.observer.K.shape}",
+            np.shape(scenario.observer.K) == (ne, nzo),
+            f"must have shape ({ne}, {nzo}), got {np.shape(scenario.observer.K)}",
         )
 
 

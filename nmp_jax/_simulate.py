@@ -61,7 +61,8 @@ MAX_SAVED = 10**7
 CHECKPOINTING = ("blocks", "treeverse")
 #: SimulationConfig's static numbers and counts, checked as such (``static_problem``)
 STATIC_KINDS = {
-    "t1": "number", "rtol": "number", "atol": "number", "divergence_bound": "number",
+    "t1": "number", "rtol": "non-negative", "atol": "non-negative",
+    "divergence_bound": "number",
     "substeps": "integer", "save_every": "integer", "max_steps": "integer", "adaptive": "bool",
 }  # fmt: skip
 
@@ -187,13 +188,6 @@ class SimulationConfig(eqx.Module):
         if K % self.save_every:
             raise ValueError(
                 f"`save_every`={self.save_every} must divide the number of samples {K}."
-            )
-        if K // self.save_every > MAX_SAVED:
-            # a saved sample of the example is 25 float64 numbers: 10^7 of them are 2 GB
-            raise ValueError(
-                f"`save_every`={self.save_every} saves {K // self.save_every} of the {K} "
-                f"samples, more than {MAX_SAVED} (about 200 bytes each); raise it (the "
-                "statistics still cover every sample)."
             )
         return K
 
@@ -498,6 +492,12 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     require_instance("config", config, SimulationConfig)
     K = config.num_samples(loop.sample_period)
     S = config.save_every
+    if K // S > MAX_SAVED:
+        # a saved sample of the example is 25 float64 numbers: 10^7 of them are 2 GB
+        raise ValueError(
+            f"`save_every`={S} saves {K // S} of the {K} samples, more than {MAX_SAVED} "
+            "(about 200 bytes each); raise it (the statistics still cover every sample)."
+        )
     Ts = loop.sample_period
     solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol)
     tableau = tableau_of(config.solver)

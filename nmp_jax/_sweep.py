@@ -298,16 +298,27 @@ def _check_reach(key: str, path: str, values: Sequence[Any]) -> None:
             raise ScenarioError(key, f"reaches {bad[0]}, but {path}: {bad[1]}")
 
 
+def perturbation_list(perturbations: Any) -> list[Perturbation]:
+    """``perturbations`` as a list (a generator is read once), checked to hold
+    :class:`Perturbation` s only."""
+    items = None
+    if not isinstance(perturbations, Perturbation | str):
+        try:
+            items = list(perturbations)
+        except TypeError:
+            pass
+    if items is None or not all(isinstance(p, Perturbation) for p in items):
+        raise ScenarioError(
+            "perturbations", f"must be a list of Perturbation, got {one_line(perturbations, 120)}"
+        )
+    return items
+
+
 def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
     """Resolve paths (``plant.*``), grids and structural variants."""
     require_instance("scenario", scenario, Scenario)
     require_int("n", n, 1)
-    if isinstance(perturbations, Perturbation) or not all(
-        isinstance(p, Perturbation) for p in perturbations
-    ):
-        raise ScenarioError(
-            "perturbations", f"must be a list of Perturbation, got {one_line(perturbations, 120)}"
-        )
+    perturbations = perturbation_list(perturbations)
     check_concrete(scenario)
     draws, grids, structural = [], [], []
     for p in perturbations:
@@ -598,9 +609,9 @@ def sweep(
     """
     if perturbations is None:
         perturbations = default_perturbations(scenario)
-    elif isinstance(perturbations, list | tuple):
-        perturbations = list(perturbations)
-    plan = make_plan(scenario, perturbations, n)  # which checks them
+    else:
+        perturbations = perturbation_list(perturbations)
+    plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
     require_int("first_index", first_index, 0)
     require_seed("key", key)

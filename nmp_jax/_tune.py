@@ -232,6 +232,12 @@ def resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario
     """
     require_instance("scenario", scenario, Scenario)
     check_concrete(scenario)
+    return _resolve_tunables(scenario, names)
+
+
+def _resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenario, list[Tunable]]:
+    """:func:`resolve_tunables` of a scenario already checked by ``check_concrete``."""
+    names = names if isinstance(names, str) else list(names)  # a generator, once
     if isinstance(names, str) or not all(isinstance(n, str) for n in names):
         raise ScenarioError(
             "params", f"must be a list of names, such as ['F', 'G', 'k'], got {names!r}"
@@ -481,7 +487,7 @@ class Objective(eqx.Module):
         if self.tunables and concrete:
             # what resolve_tunables refuses (a switched-off setting: a silent zero
             # gradient) is refused here too, for tunables made for another scenario
-            resolve_tunables(self.scenario, [t.path for t in self.tunables])
+            _resolve_tunables(self.scenario, [t.path for t in self.tunables])
         require_int("batch", self.batch, 0)
         require_seed("key", self.key)
         if not isinstance(self.weights, LossWeights):
@@ -559,6 +565,8 @@ class Objective(eqx.Module):
         sim = self.scenario.simulation
         K = sim.num_samples(self.scenario.sample_period)
         ck = auto_blocks(K) if self.checkpoints == "auto" else self.checkpoints
+        if sim.differentiation == "forward":
+            ck = None  # forward mode stores nothing (see _for_mode)
         return dataclasses.replace(
             sim, save_every=K, checkpoints=ck, checkpointing=self.checkpointing
         )
@@ -628,7 +636,8 @@ def _designed(objective: Objective) -> Objective:
     raise_failed_checks(objective.scenario, verdicts)  # at the scenario's own values
     if objective._feeds_design() is not None:
         return objective
-    return dataclasses.replace(objective, design=design)
+    # tree_at, not replace: the objective is checked already (its __check_init__)
+    return eqx.tree_at(lambda o: o.design, objective, design, is_leaf=lambda x: x is None)
 
 
 #: how :func:`gradient` and :func:`tune` differentiate
@@ -689,9 +698,8 @@ def _for_mode(objective: Objective, mode: str) -> Objective:
         )
     sc = objective.scenario
     sim = dataclasses.replace(sc.simulation, differentiation="forward")
-    return dataclasses.replace(
-        objective, checkpoints=None, scenario=dataclasses.replace(sc, simulation=sim)
-    )
+    # tree_at, not replace: the objective is checked already (its __check_init__)
+    return eqx.tree_at(lambda o: o.scenario, objective, dataclasses.replace(sc, simulation=sim))
 
 
 def _value_and_grad(objective: Objective, theta: dict[str, jax.Array], mode: str):

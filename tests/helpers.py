@@ -377,7 +377,6 @@ BAD_DICTS = [
     ("shape-K", {"observer": {"K": [[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, "observer.K", "(6, 5)"),
     ("shape-K-nocomp", {"observer": {"K": [[1.0]]}, "compensator": NO_COMP}, "observer.K", "(3, 2)"),
     ("shape-Q", {"lyapunov": {"Q": np.eye(3).tolist()}}, "lyapunov.Q", "(6, 6)"),
-    ("saved-too-many", {"simulation": {"t1": 1e6}}, "simulation.save_every", "more than 10000000"),
     ("shape-N0", {"network": {"N0": np.zeros((5, 10)).tolist()}}, "network.N0", "(6, 10)"),
     ("shape-M0", {"network": {"M0": [0.0] * 10}}, "network.M0", "11"),
     ("nan-float", {"network": {"F": NAN}}, "network.F", "finite"),

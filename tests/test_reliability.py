@@ -876,3 +876,68 @@ def test_plots_take_the_result_objects_and_name_a_wrong_argument():
     np.testing.assert_array_equal(plots.tuning_loss(result).axes[0].lines[0].get_ydata(), [3, 2, 1])
     with pytest.raises(TypeError, match="`history`"):
         plots.tuning_loss({})
+
+
+class _LimitedPlant(nj.AbstractPlant):
+    """Plant (27)'s structure with fields a user may add: an infinite limit, a callable."""
+
+    limit: jax.Array
+    shape: object  # a function, a leaf the checks leave alone
+    gain: float = 1.0  # a Python float, which a fault can set
+    relative_degree: int = eqx.field(default=1, static=True, init=False)
+    order: int = eqx.field(default=3, static=True, init=False)
+
+    def internal(self, z0, xi):
+        return nj.CDC2002Plant().internal(z0, xi)
+
+    def h(self, z0, xi, u):
+        return nj.CDC2002Plant().h(
+            z0, xi, self.gain * jnp.clip(self.shape(u), -self.limit, self.limit)
+        )
+
+
+def test_legitimate_python_inputs_pass_the_checks():
+    # what the input checks must not refuse (each ran before them; found by a review of
+    # the checks in session 19): settings the loop never reads, lists for vectors, a
+    # user plant's own leaves, a fault on a Python float, generators, zero tolerances
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+    R = dataclasses.replace
+    off = R(sc, network=R(sc.network, enabled=False, F=0.0, G=0.0))  # frozen weights
+    K = np.asarray(nj.build(sc).observer.K)
+    fine = {
+        "network off, F = G = 0": off,
+        "compensator off, lqr_R = 0": R(
+            sc, compensator=R(sc.compensator, enabled=False, lqr_R=0.0)
+        ),
+        "explicit K, speed 1 unused": R(sc, observer=R(sc.observer, K=K, speed=1.0)),
+        "plant_x0 a list": R(sc, plant_x0=[0.1, 0.0, 0.0]),
+        "M0 a list": R(sc, network=R(sc.network, M0=[0.01] * 11)),
+        "own plant": R(sc, plant=_LimitedPlant(limit=jnp.asarray(jnp.inf), shape=jnp.tanh)),
+        "fault on a float": R(
+            eqx.tree_at(lambda s: s.plant.xi_u, sc, 0.8),
+            fault=nj.FaultConfig(coefficient="xi_u", value=0.5, time=0.1),
+        ),
+        "zero rtol": R(sc, simulation=nj.SimulationConfig(t1=0.2, solver="tsit5", rtol=0.0)),
+    }
+    for name, s in fine.items():
+        nj.validate(s)  # the checks of a file, and the design conditions
+        loop = nj.build(s)
+        assert isinstance(loop, nj.ClosedLoop), name
+    nj.build(sc, network_enabled=False)  # and run's override
+    # the list runs as the array does
+    a, b = nj.run(fine["plant_x0 a list"]), nj.run(R(sc, plant_x0=np.array([0.1, 0.0, 0.0])))
+    np.testing.assert_array_equal(np.asarray(a.y), np.asarray(b.y))
+    # generators are read once, as lists
+    perts = [nj.Perturbation("network.F", relative=0.1)]
+    plan = nj._sweep.make_plan(sc, (p for p in perts), 2)
+    assert plan.param_names == ("network.F",)
+    assert [t.path for t in nj.resolve_tunables(sc, (n for n in ["F"]))[1]] == ["network.F"]
+    # a long horizon's file loads; only a run that would save every sample is refused
+    long = nj.loads_scenario("[simulation]\nt1 = 2e5\n")
+    with pytest.raises(ValueError, match="`save_every`"):
+        nj.run(long)
+    loop = nj.build(sc)
+    fields = {f.name: getattr(loop, f.name) for f in dataclasses.fields(loop)}
+    kw = {k: fields[k] for k in ("plant", "model", "controller", "command", "network", "M0", "N0")}
+    assembled = nj.assemble(**kw, sample_period=0.01, delay_steps=20.0, window=3)
+    assert assembled.delay_steps == 20
