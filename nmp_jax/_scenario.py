@@ -955,7 +955,7 @@ def check_concrete(scenario: Scenario, *, network_enabled: bool | None = None) -
         _require(
             "network.M0",
             np.shape(network.M0) == (network.hidden + 1,),
-            f"must have {network.hidden + 1} entries (hidden + 1), got {np.shape(network.M0)[0] if np.ndim(network.M0) else np.shape(network.M0)}",
+            f"must have {network.hidden + 1} entries (hidden + 1), got {np.size(network.M0)}",
         )
     cfg = scenario.compensator
     explicit = [k for k in ("A", "B", "c", "d") if getattr(cfg, k) is not None]

@@ -319,7 +319,6 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     require_instance("scenario", scenario, Scenario)
     require_int("n", n, 1)
     perturbations = perturbation_list(perturbations)
-    check_concrete(scenario)
     draws, grids, structural = [], [], []
     for p in perturbations:
         if p.kind == "structural":
@@ -611,6 +610,7 @@ def sweep(
         perturbations = default_perturbations(scenario)
     else:
         perturbations = perturbation_list(perturbations)
+    check_concrete(scenario)  # make_plan leaves it to its callers (objectives call it often)
     plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
     require_int("first_index", first_index, 0)

@@ -40,6 +40,7 @@ from ._scenario import (
     require_int,
     require_seed,
     touches_design,
+    unused_because,
 )
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
@@ -255,26 +256,20 @@ def _resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenari
             )
         if path in ("network.init_seed", "disturbance.noise_seed"):
             raise ScenarioError(name, f"{path} is an integer seed; it has no gradient")
-        if path == "observer.speed" and scenario.observer.K is not None:
-            raise ScenarioError(
-                name, "observer.speed has no effect: the scenario gives an explicit observer.K"
-            )
-        if path.startswith("compensator.") and not scenario.compensator.enabled:
-            raise ScenarioError(name, f"{path} has no effect: the compensator is off")
-        if path.startswith("compensator.") and scenario.compensator.A is not None:
-            raise ScenarioError(
-                name, f"{path} has no effect: the compensator's matrices are given explicitly"
-            )
+        # what the loop never reads, and what tuning cannot move: explicit compensator
+        # matrices, and with the network off its weights (init_scale stays: the
+        # weight-norm penalty reads the frozen N0)
+        reason = unused_because(scenario, path)
         if (
-            path.startswith("network.")
-            and path != "network.init_scale"
-            and not scenario.network.enabled
+            reason is None
+            and path.startswith("compensator.")
+            and scenario.compensator.A is not None
         ):
-            raise ScenarioError(name, f"{path} has no effect: the network is off")
-        if path == "network.init_scale" and scenario.network.N0 is not None:
-            raise ScenarioError(
-                name, "network.init_scale has no effect: the scenario gives N0 explicitly"
-            )
+            reason = "the compensator's matrices are given explicitly"
+        if reason is None and path.startswith("network.") and path != "network.init_scale":
+            reason = None if scenario.network.enabled else "the network is off"
+        if reason:
+            raise ScenarioError(name, f"{path} has no effect: {reason}")
         if path in PD_MATRICES:
             if _get(scenario, path) is None:
                 scenario = _set(scenario, path, _default_matrix(scenario, path))
