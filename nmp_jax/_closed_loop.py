@@ -14,6 +14,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 from jaxtyping import Array
 
 from ._buffer import RingBuffer, buffer_length
@@ -55,6 +56,11 @@ class LoopState(eqx.Module):
     compensator: Array
     M: Array
     N: Array
+
+
+#: the name of ``eta_k`` (15) for ``jax.checkpoint`` policies: reverse mode saves it
+#: rather than the ring buffer it is read from (see ``simulate``)
+ETA_NAME = "nmp_jax.eta"
 
 
 class Held(NamedTuple):
@@ -286,7 +292,7 @@ class ClosedLoop(eqx.Module):
                 buffer.taps(1, n1, D),
             ]
         )
-        return buffer, Held(eta, y_noise)
+        return buffer, Held(checkpoint_name(eta, ETA_NAME), y_noise)
 
     # -- the continuous part -----------------------------------------------------
     def linear_part(

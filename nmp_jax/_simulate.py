@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from ._closed_loop import ClosedLoop, LoopState, Signals
+from ._closed_loop import ETA_NAME, ClosedLoop, LoopState, Signals
 from ._fields import require_instance, static_problem, strongly_typed
 from ._lowered import lower
 from ._sharding import auto_axes_when_explicit
@@ -553,10 +553,16 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
         scan = functools.partial(eqxi.scan, kind="checkpointed", checkpoints=config.checkpoints)
 
     # reverse mode recomputes each step from its carry rather than storing its
-    # intermediates: fewer, smaller kernels per reverse step on CPU
+    # intermediates: fewer, smaller kernels per reverse step on CPU. It keeps eta_k
+    # (15), so the ring buffer it is read from is not stored at every step (the
+    # buffer's own derivative needs only the shared head): the 41 x 2 samples of the
+    # example per run and step become eta's 6 (batch 64, 5 s, every step stored:
+    # 5.07x the forward pass against 5.30x)
+    save_eta = jax.checkpoint_policies.save_only_these_names(ETA_NAME)
+
     def step(carry, k, record: bool):
         f = functools.partial(sample_step, record=record)
-        return jax.checkpoint(f, prevent_cse=False)(carry, k)
+        return jax.checkpoint(f, prevent_cse=False, policy=save_eta)(carry, k)
 
     def unrecorded(ck, _):
         c, k = ck

@@ -191,10 +191,12 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     # 300 samples, all 300 steps in the inner scan: "auto" (15 blocks of 20 steps; a
     # count with a shorter last block is tested in test_simulate) and treeverse with 7
     # checkpoints, against plain reverse mode; then XLA's
-    # temporary buffers of the compiled gradients (compiled only) at a 9x horizon:
-    # plain reverse mode stores every step, 9x; "auto" blocks store 2 sqrt(steps)
-    # carries, which grow sqrt(9) = 3x, the rest not at all (measured 2.2x; a constant
-    # would give 1x)
+    # temporary buffers of the compiled gradients (compiled only): plain reverse mode
+    # stores every step, so its buffers grow linearly, by the same amount for each step
+    # (3 -> 9 -> 27 s: increments in the ratio (2700 - 900) / (900 - 300) = 3; a growth
+    # as sqrt(steps) would give 1.73, none 0/0). At a 9x horizon "auto" blocks store 2
+    # sqrt(steps) carries, which grow sqrt(9) = 3x, the rest not at all (measured 1.78x;
+    # a constant would give 1x)
     def compiled(t1, checkpoints, checkpointing="blocks"):
         sc, tun, theta = _fgk(t1)
         obj = Objective(sc, tun, WEIGHTS, checkpoints=checkpoints, checkpointing=checkpointing)
@@ -209,7 +211,15 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
         for k in g:
             np.testing.assert_allclose(g[k], g0[k], rtol=1e-10, atol=1e-15)
     temp = lambda c: c.memory_analysis().temp_size_in_bytes
-    assert 8.0 < temp(compiled(27.0, None)[0]) / temp(plain) < 9.5
+    t3, t9, t27 = temp(plain), temp(compiled(9.0, None)[0]), temp(compiled(27.0, None)[0])
+    assert 2.7 < (t27 - t9) / (t9 - t3) < 3.3, (t3, t9, t27)
+    # what a step stores: its state, and eta (15) rather than the ring buffer eta is
+    # read from (the buffer, 41 x 2 samples, is larger than the rest of the state)
+    loop = nj.build(_fgk(3.0)[0])
+    state = sum(a.nbytes for a in jax.tree_util.tree_leaves(loop.initial_state()))
+    buffer = loop.initial_buffer().values.nbytes
+    per_step = (t27 - t9) / (2700 - 900)
+    assert state < per_step < state + buffer / 2, (per_step, state, buffer)
     assert 1.5 < temp(compiled(27.0, "auto")[0]) / temp(auto) < 3.2
 
 
