@@ -556,8 +556,8 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     # intermediates: fewer, smaller kernels per reverse step on CPU. It keeps eta_k
     # (15), so the ring buffer it is read from is not stored at every step (the
     # buffer's own derivative needs only the shared head): the 41 x 2 samples of the
-    # example per run and step become eta's 6 (batch 64, 5 s, every step stored:
-    # 5.07x the forward pass against 5.30x)
+    # example per run and step become eta's 6 (one run at 90 s, every step stored:
+    # 4.3x the forward pass against 4.9x, XLA's buffers 6.5 against 11.8 MiB)
     save_eta = jax.checkpoint_policies.save_only_these_names(ETA_NAME)
 
     def step(carry, k, record: bool):
