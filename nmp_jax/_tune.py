@@ -801,9 +801,9 @@ def _check_theta(objective: Objective, theta: Any) -> None:
     for t in objective.tunables:
         v = theta[t.path]
         shape = jnp.shape(v) if eqx.is_array_like(v) and not isinstance(v, str) else None
-        expected = (t.size,) if t.transform == "cholesky" else t.shape  # as to_theta gives
-        if shape != expected:
-            raise ValueError(f"`theta[{t.path!r}]` must have shape {expected}, got {shape!r}")
+        want = (t.size,) if t.transform == "cholesky" else t.shape  # as to_theta gives
+        if shape != want:
+            raise ValueError(f"`theta[{t.path!r}]` must have shape {want}, got {shape!r}")
         if not jnp.issubdtype(jnp.result_type(v), jnp.floating):
             raise ValueError(f"`theta[{t.path!r}]` must hold floats, got {jnp.result_type(v)}")
         if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(v))):
