@@ -4,9 +4,9 @@ import sys
 
 #: XLA:CPU's older kernel emitters instead of its fusion emitters: the suite is almost
 #: all compiles, and they compile this library's programs faster, to the same numbers
-#: within an ulp (measured: README, "Two commands"). NMP_JAX_TEST_XLA_DEFAULTS=1 keeps
-#: XLA's defaults. test_sweep.py's sharded test starts a process with XLA's defaults,
-#: which checks the flag's numbers against them.
+#: within an ulp (measured: docs/performance.md, "The two commands' time").
+#: NMP_JAX_TEST_XLA_DEFAULTS=1 keeps XLA's defaults. test_sweep.py's sharded test starts
+#: a process with XLA's defaults, which checks the flag's numbers against them.
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
