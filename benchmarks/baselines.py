@@ -214,13 +214,17 @@ class LoopData:
         x[o[6] : o[7]] = self.N0.reshape(-1)
         return x
 
-    def command(self, t: float) -> float:
-        """``yc(t)`` with the library's definition (README "Semantics")."""
+    def command(self, t: float, left: bool = False) -> float:
+        """``yc(t)`` with the library's definition (README "Semantics"): right-continuous,
+        or its left limit ``yc(t^-)`` (a stage at a step's end), a switch within a
+        rounding error of ``t`` counting as at ``t``."""
         A = self.amplitude
+        tol = 16 * np.finfo(float).eps * max(1.0, abs(t))
+        ts = t - tol if left else t + tol  # the time just inside the side asked for
         if self.command_kind == "step":
-            return A if t >= 0 else 0.0
+            return A if ts >= 0 else 0.0
         if self.command_kind == "square":
-            return A if t % self.period < 0.5 * self.period else -A
+            return A if ts % self.period < 0.5 * self.period else -A
         return A * math.sin(2 * math.pi * t / self.period)
 
 
@@ -260,12 +264,13 @@ class NumpyLoop:
         self.p = p
         self.n_eta, self.n2 = d.n_eta, d.hidden
 
-    def signals(self, t: float, x: np.ndarray, eta: np.ndarray) -> tuple:
-        """``(yc, y, y_ref, e, u, u_nn, u_dc, z, z_obs, sigma, s, v)`` at ``t``."""
+    def signals(self, t: float, x: np.ndarray, eta: np.ndarray, left: bool = False) -> tuple:
+        """``(yc, y, y_ref, e, u, u_nn, u_dc, z, z_obs, sigma, s, v)`` at ``t`` (``left``:
+        with the command's left limit)."""
         d = self.d
         sp, sc, sl, se, sd, sm, sn = self.sl
         xp, xc, xl, xdc = x[sp], x[sc], x[sl], x[sd]
-        yc = d.command(t)
+        yc = d.command(t, left)
         y = xp[0]
         y_ref = d.cy @ xl
         e = yc - y
@@ -288,11 +293,11 @@ class NumpyLoop:
         u = u_ec - u_nn - u_dc
         return yc, y, y_ref, e, u, u_nn, u_dc, z, z_obs, sigma, s, v
 
-    def rhs(self, t: float, x: np.ndarray, eta: np.ndarray) -> np.ndarray:
+    def rhs(self, t: float, x: np.ndarray, eta: np.ndarray, left: bool = False) -> np.ndarray:
         """The time derivative of the flat state, ``eta`` held."""
         d, p = self.d, self.p
         sp, sc, sl, se, sd, sm, sn = self.sl
-        yc, y, _, e, u, u_nn, _, z, z_obs, sigma, s, v = self.signals(t, x, eta)
+        yc, y, _, e, u, u_nn, _, z, z_obs, sigma, s, v = self.signals(t, x, eta, left)
         xi, z1, z2 = x[sp]
         xc, xl, E_hat, xdc = x[sc], x[sl], x[se], x[sd]
         out = np.empty_like(x)
@@ -331,7 +336,7 @@ def _rk4_step(f: Callable, t0: float, dt: float, x: np.ndarray, eta: np.ndarray)
     k1 = f(t0, x, eta)
     k2 = f(t0 + 0.5 * dt, x + dt * (0.5 * k1), eta)
     k3 = f(t0 + 0.5 * dt, x + dt * (0.5 * k2), eta)
-    k4 = f(t0 + dt, x + dt * k3, eta)
+    k4 = f(t0 + dt, x + dt * k3, eta, True)  # the step's end: the inputs' left limits
     return x + dt * (k1 / 6 + k2 / 3 + k3 / 3 + k4 / 6)
 
 
@@ -370,7 +375,7 @@ def _sampled_loop(d: LoopData, t1: float, advance: Callable, record: bool) -> Ba
             alive = False
             break
         x = x_new
-        u_before = lp.signals(t + Ts, x, eta)[4]
+        u_before = lp.signals(t + Ts, x, eta, True)[4]  # u(t_{k+1}^-)
     if not alive:
         raise FloatingPointError(f"baseline diverged at t = {(k + 1) * Ts}")
     o = d.offsets()
@@ -623,17 +628,19 @@ class ScanLoop:
         return v.reshape(v.shape + (1,) * (like.ndim - 1))
 
     # -- the continuous part -------------------------------------------------------
-    def command(self, p: ScanParams, t: Any) -> Any:
+    def command(self, p: ScanParams, t: Any, left: bool = False) -> Any:
         import jax.numpy as jnp
 
         A, kind = p.amplitude, self.d.command_kind
+        tol = 16 * jnp.finfo(jnp.result_type(t)).eps * jnp.maximum(1.0, jnp.abs(t))
+        ts = t - tol if left else t + tol  # as NumpyLoop's: the side asked for
         if kind == "step":
-            return jnp.where(t >= 0, A, 0.0 * A)
+            return jnp.where(ts >= 0, A, 0.0 * A)
         if kind == "square":
-            return jnp.where(jnp.mod(t, p.period) < 0.5 * p.period, A, -A)
+            return jnp.where(jnp.mod(ts, p.period) < 0.5 * p.period, A, -A)
         return A * jnp.sin(2 * jnp.pi * t / p.period)
 
-    def signals(self, p: ScanParams, t: Any, x: Any, eta: Any) -> tuple:
+    def signals(self, p: ScanParams, t: Any, x: Any, eta: Any, left: bool = False) -> tuple:
         """``(yc, y, y_ref, e, u, u_nn, z, z_obs, sigma, s, v)`` at ``t``."""
         import jax
         import jax.numpy as jnp
@@ -641,7 +648,7 @@ class ScanLoop:
         d, o, mv = self.d, self.o, self.mv
         batch = x.shape[1:]
         xc, xl, xdc = x[o[1] : o[2]], x[o[2] : o[3]], x[o[4] : o[5]]
-        yc = self.command(p, t)
+        yc = self.command(p, t, left)
         y = x[0]
         y_ref = mv(p.cy, xl)
         e = yc - y
@@ -669,12 +676,12 @@ class ScanLoop:
         u = u_ec - u_nn - u_dc
         return yc, y, y_ref, e, u, u_nn, z, z_obs, sigma, s, v
 
-    def rhs(self, p: ScanParams, t: Any, x: Any, eta: Any) -> Any:
+    def rhs(self, p: ScanParams, t: Any, x: Any, eta: Any, left: bool = False) -> Any:
         """The time derivative of the flat state, ``eta`` held."""
         import jax.numpy as jnp
 
         d, o, mv, col = self.d, self.o, self.mv, self.col
-        yc, _, _, e, u, u_nn, z, z_obs, sigma, s, v = self.signals(p, t, x, eta)
+        yc, _, _, e, u, u_nn, z, z_obs, sigma, s, v = self.signals(p, t, x, eta, left)
         c = p.plant
         xi, z1, z2 = x[0], x[1], x[2]
         xc, xl, E_hat, xdc = x[o[1] : o[2]], x[o[2] : o[3]], x[o[3] : o[4]], x[o[4] : o[5]]
@@ -711,7 +718,7 @@ class ScanLoop:
             k1 = self.rhs(p, ta, x, eta)
             k2 = self.rhs(p, ta + 0.5 * dt, x + dt * (0.5 * k1), eta)
             k3 = self.rhs(p, ta + 0.5 * dt, x + dt * (0.5 * k2), eta)
-            k4 = self.rhs(p, ta + dt, x + dt * k3, eta)
+            k4 = self.rhs(p, ta + dt, x + dt * k3, eta, True)  # the left limits
             x = x + dt * (k1 / 6 + k2 / 3 + k3 / 3 + k4 / 6)
         return x
 
@@ -755,7 +762,8 @@ class ScanLoop:
         keep = alive & (jnp.max(jnp.abs(x_new), axis=0) <= self.d.divergence_bound)
         t_div = jnp.where(alive & ~keep, t + self.Ts, t_div)
         x = jnp.where(keep, x_new, x)
-        u_before = jnp.where(keep, self.signals(p, t + self.Ts, x, eta)[4], 0.0 * u_before)
+        u_end = self.signals(p, t + self.Ts, x, eta, True)[4]  # u(t_{k+1}^-)
+        u_before = jnp.where(keep, u_end, 0.0 * u_before)
         rec = tuple(jnp.where(alive, a, jnp.nan) for a in rec) if self.record else None
         return (x, buf, u_before, keep, t_div, metrics), rec
 

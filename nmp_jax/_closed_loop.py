@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.ad_checkpoint import checkpoint_name
-from jaxtyping import Array
+from jaxtyping import Array, ArrayLike
 
 from ._buffer import RingBuffer, buffer_length
 from ._command import Command
@@ -338,8 +338,10 @@ class ClosedLoop(eqx.Module):
             compensator_dot=dc_dot,
         )
 
-    def _evaluate(self, t: Array, x: LoopState, held: Held) -> tuple[Signals, LinearPart]:
-        yc = self.command(t)
+    def _evaluate(
+        self, t: Array, x: LoopState, held: Held, left: ArrayLike = False
+    ) -> tuple[Signals, LinearPart]:
+        yc = self.command(t, left=left)
         y = self.plant.output(x.plant)
         y_meas = y + held.y_noise
         if self.network_enabled:
@@ -352,19 +354,24 @@ class ClosedLoop(eqx.Module):
         E = x.reference - jnp.concatenate([xi, z0[:q], x.controller])  # (18)
         if self.compensator is not None:
             E = jnp.concatenate([E, x.compensator])
-        u_plant = self.disturbance.plant_input(t, lp.u)
+        u_plant = self.disturbance.plant_input(t, lp.u, left=left)
         s = Signals(
             yc, y, y_meas, lp.y_ref, lp.u_ec, u_nn, lp.u_dc, lp.u, u_plant, lp.z, lp.z_obs, E
         )
         return s, lp
 
-    def signals(self, t: Array, x: LoopState, held: Held) -> Signals:
-        """All signals at time ``t`` for state ``x`` and the sampler's ``held`` values."""
-        return self._evaluate(t, x, held)[0]
+    def signals(self, t: Array, x: LoopState, held: Held, *, left: ArrayLike = False) -> Signals:
+        """All signals at time ``t`` for state ``x`` and the sampler's ``held`` values;
+        ``left``: with the time-switched inputs' left limits at ``t`` (``u(t^-)``)."""
+        return self._evaluate(t, x, held, left)[0]
 
-    def vector_field(self, t: Array, x: LoopState, held: Held) -> LoopState:
-        """Right-hand side of the continuous part, the sampler's values held."""
-        s, lp = self._evaluate(t, x, held)
+    def vector_field(
+        self, t: Array, x: LoopState, held: Held, *, left: ArrayLike = False
+    ) -> LoopState:
+        """Right-hand side of the continuous part, the sampler's values held; ``left``:
+        the inputs' left limits at ``t``, for a stage at a step's end
+        (:mod:`nmp_jax._command`)."""
+        s, lp = self._evaluate(t, x, held, left)
         if self.network_enabled:
             M_dot, N_dot = self.network.weight_rates(
                 x.M, x.N, held.eta, x.E_hat, self.P @ self.observer.bbar
@@ -372,7 +379,9 @@ class ClosedLoop(eqx.Module):
         else:
             M_dot, N_dot = jnp.zeros_like(x.M), jnp.zeros_like(x.N)
         return LoopState(
-            plant=self.disturbance.active_plant(t, self.plant).vector_field(x.plant, s.u_plant),
+            plant=self.disturbance.active_plant(t, self.plant, left=left).vector_field(
+                x.plant, s.u_plant
+            ),
             controller=lp.controller_dot,
             reference=lp.reference_dot,
             E_hat=lp.E_hat_dot,

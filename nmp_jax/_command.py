@@ -1,4 +1,11 @@
-"""The command ``yc(t)``: a continuous-time input, evaluated at the solver's own times."""
+"""The command ``yc(t)``: a continuous-time input, evaluated at the solver's own times,
+and :func:`after`, the time switch it shares with the disturbance's step and fault.
+
+A Runge-Kutta step over ``[t0, t0 + h]`` integrates the inputs on the open interval, so
+a stage at the step's end (``c = 1``) takes an input's left limit there: a switch that
+falls on a step's end then belongs to the next step, and a fixed step keeps its order
+across it (right-continuous values there would put an error of order ``h`` into every
+step that ends on a switch). Everything else takes the right-continuous value."""
 
 from __future__ import annotations
 
@@ -13,10 +20,44 @@ from ._fields import numeric
 CommandKind = Literal["step", "square", "sine"]
 COMMAND_KINDS: tuple[str, ...] = ("step", "square", "sine")
 
+#: a switch within this many ulps of ``t`` (relative to ``max(1, |t|)``) counts as at
+#: ``t``: times such as ``t_k + h`` are rounded, and a switch they meet must not fall on
+#: the wrong side of them
+SWITCH_ULPS = 16
+
+
+def _time(t: ArrayLike) -> Array:
+    t = jnp.asarray(t)
+    return t if jnp.issubdtype(t.dtype, jnp.floating) else t.astype(float)
+
+
+def _switch_tol(t: Array) -> Array:
+    return SWITCH_ULPS * jnp.finfo(t.dtype).eps * jnp.maximum(1.0, jnp.abs(t))
+
+
+def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
+    """Whether the switch at ``T`` has happened at ``t``: ``t >= T`` (the
+    right-continuous value), or with ``left`` true ``t > T`` (the left limit at ``t``,
+    for a stage at a step's end). A ``T`` within a few ulps of ``t`` counts as ``t``.
+
+    Parameters
+    ----------
+    t
+        The time (a float array).
+    T
+        The switch time (``inf``: never).
+    left
+        The left limit (a bool, or bools broadcasting with ``t``).
+    """
+    t = _time(t)
+    tol = _switch_tol(t)
+    return t + jnp.where(left, -tol, tol) >= T
+
 
 class Command(eqx.Module):
     """``step``: ``A`` for ``t >= 0``; ``square``: ``+A`` while ``(t mod period) <
-    period / 2``, else ``-A``; ``sine``: ``A sin(2 pi t / period)``.
+    period / 2``, else ``-A``; ``sine``: ``A sin(2 pi t / period)``. Right-continuous;
+    ``command(t, left=True)`` is the left limit ``yc(t^-)`` (module doc).
 
     Parameters
     ----------
@@ -36,12 +77,15 @@ class Command(eqx.Module):
         if self.kind not in COMMAND_KINDS:
             raise ValueError(f"command `kind` must be one of {COMMAND_KINDS}, got {self.kind!r}.")
 
-    def __call__(self, t: ArrayLike) -> Array:
-        t = jnp.asarray(t)
+    def __call__(self, t: ArrayLike, *, left: ArrayLike = False) -> Array:
+        t = _time(t)
         A = jnp.asarray(self.amplitude, t.dtype)
         if self.kind == "step":
-            return jnp.where(t >= 0, A, jnp.zeros_like(A))
+            return jnp.where(after(t, 0.0, left=left), A, jnp.zeros_like(A))
         if self.kind == "square":
-            phase = jnp.mod(t, self.period)
+            # the phase of a time just inside the side asked for: a switch within the
+            # tolerance of t counts as at t
+            tol = _switch_tol(t)
+            phase = jnp.mod(t + jnp.where(left, -tol, tol), self.period)
             return jnp.where(phase < 0.5 * self.period, A, -A)
-        return A * jnp.sin(2 * jnp.pi * t / self.period)
+        return A * jnp.sin(2 * jnp.pi * t / self.period)  # continuous: both limits

@@ -6,8 +6,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, PRNGKeyArray
 
+from ._command import after
 from ._fields import numeric
 from ._plant import AbstractPlant
 
@@ -28,7 +29,8 @@ class Disturbance(eqx.Module):
     input_constant
         A constant added to the plant input.
     input_step, input_step_time
-        A step of size ``input_step`` added to the plant input from ``input_step_time``.
+        A step of size ``input_step`` added to the plant input from ``input_step_time``
+        (right-continuous, as the command; a stage at a step's end takes the left limit).
     saturation
         Actuator limit: the plant receives ``clip(u, -saturation, saturation)``.
     fault_plant, fault_time
@@ -52,14 +54,17 @@ class Disturbance(eqx.Module):
         key = jax.random.fold_in(self.noise_key, k)
         return jnp.asarray(self.noise_std, dtype) * jax.random.normal(key, (), dtype)
 
-    def plant_input(self, t: Array, u: Array) -> Array:
-        """The input the plant receives: disturbed, then saturated."""
-        u = u + self.input_constant + jnp.where(t >= self.input_step_time, self.input_step, 0.0)
-        return jnp.clip(u, -self.saturation, self.saturation)
+    def plant_input(self, t: Array, u: Array, *, left: ArrayLike = False) -> Array:
+        """The input the plant receives: disturbed, then saturated (``left``: the step's
+        left limit at ``t``, :func:`~nmp_jax._command.after`)."""
+        step = jnp.where(after(t, self.input_step_time, left=left), self.input_step, 0.0)
+        return jnp.clip(u + self.input_constant + step, -self.saturation, self.saturation)
 
-    def active_plant(self, t: Array, plant: AbstractPlant) -> AbstractPlant:
-        """The plant in force at time ``t``."""
+    def active_plant(
+        self, t: Array, plant: AbstractPlant, *, left: ArrayLike = False
+    ) -> AbstractPlant:
+        """The plant in force at time ``t`` (``left``: just before ``t``)."""
         if self.fault_plant is None:
             return plant
-        after = t >= self.fault_time
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(after, b, a), plant, self.fault_plant)
+        on = after(t, self.fault_time, left=left)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(on, b, a), plant, self.fault_plant)

@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
+from jaxtyping import Array, ArrayLike
 
 from ._closed_loop import ClosedLoop, Held, LoopState
 from ._fields import stack_scalars
@@ -121,17 +121,23 @@ class LoweredLoop(eqx.Module):
         return FastState(x, alpha[0] * N0 + jnp.outer(c.held.eta, beta))
 
     def rates(
-        self, t: Array, s: StageState, c: Interval, yc: Array | None = None
+        self,
+        t: Array,
+        s: StageState,
+        c: Interval,
+        yc: Array | None = None,
+        left: ArrayLike = False,
     ) -> tuple[StageState, StageSignals]:
         """The right-hand side in the interval's coordinates, and the signals at ``t``;
-        ``yc``: the command at ``t``, if already evaluated."""
+        ``yc``: the command at ``t``, if already evaluated; ``left``: the time-switched
+        inputs' left limits at ``t`` (a stage at a step's end, :mod:`._command`)."""
         loop, net, n = self.loop, self.loop.network, self.n_lin
         z, np_, nx = s.z, self.sizes[0], self.n_x
         # one split, whose transpose is one concatenation (slices would transpose to
         # a padded full-length cotangent each)
         plant, lin, m0, m, alpha, beta = jnp.split(z, [np_, np_ + n, np_ + n + 1, nx, nx + 1])
         m0, alpha = m0[0], alpha[0]
-        yc = loop.command(t) if yc is None else yc
+        yc = loop.command(t, left=left) if yc is None else yc
         y = loop.plant.output(plant)
         y_meas = y + c.held.y_noise
         if loop.network_enabled:
@@ -144,8 +150,9 @@ class LoweredLoop(eqx.Module):
         out = w @ self.WT
         lin_dot, u, y_ref, r = jnp.split(out, [n, n + 1, n + 2])
         u, y_ref, r = u[0], y_ref[0], r[0]
-        u_plant = loop.disturbance.plant_input(t, u)
-        plant_dot = loop.disturbance.active_plant(t, loop.plant).vector_field(plant, u_plant)
+        u_plant = loop.disturbance.plant_input(t, u, left=left)
+        active = loop.disturbance.active_plant(t, loop.plant, left=left)
+        plant_dot = active.vector_field(plant, u_plant)
         if loop.network_enabled:
             m0_dot, m_dot, g = net.rates_of(m0, m, v, r)  # (22)
             alpha_dot = -net.G * net.k * alpha

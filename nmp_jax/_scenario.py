@@ -617,15 +617,18 @@ def _require(key: str, ok: bool, message: str) -> None:
         raise ScenarioError(key, message)
 
 
-def require_int(key: str, value: Any, minimum: int, *, optional: bool = False) -> None:
+def require_int(
+    key: str, value: Any, minimum: int, *, maximum: int | None = None, optional: bool = False
+) -> None:
     """Raise :class:`ScenarioError` naming ``key`` unless ``value`` is an integer (not a
-    bool) ``>= minimum``, or ``None`` when ``optional``."""
+    bool) ``>= minimum`` (and ``<= maximum``, if given), or ``None`` when ``optional``."""
     if optional and value is None:
         return
     ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
-    if not (ok and value >= minimum):
+    if not (ok and value >= minimum and (maximum is None or value <= maximum)):
         either = "None or " if optional else ""
-        raise ScenarioError(key, f"must be {either}an integer >= {minimum}, got {value!r}")
+        what = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum:,}]"
+        raise ScenarioError(key, f"must be {either}an integer {what}, got {value!r}")
 
 
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:

@@ -4,7 +4,8 @@ Semantics (fixed; see README "Semantics"):
 
 - At ``t_k = k Ts`` the sampler stores ``(u(t_k^-), y(t_k))`` and assembles ``eta_k``.
 - Over ``[t_k, t_k+1)`` the continuous states are advanced by the solver with ``eta_k``
-  held; ``yc(t)`` is evaluated at the solver's own stage times.
+  held; ``yc(t)`` is evaluated at the solver's own stage times, a stage at a step's end
+  taking the left limits of the time-switched inputs (:mod:`._command`).
 - Fixed steps of ``Ts / substeps`` by default; with ``adaptive`` a PID step-size
   controller runs inside each interval (``diffrax.diffeqsolve``).
 - After every interval the state is checked: non-finite or past ``divergence_bound``
@@ -27,6 +28,7 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ETA_NAME, ClosedLoop, LoopState, Signals
+from ._command import after
 from ._fields import require_instance, static_problem, strongly_typed
 from ._lowered import lower
 from ._sharding import auto_axes_when_explicit
@@ -157,7 +159,6 @@ class SimulationConfig(eqx.Module):
                 f"choose one of {ADAPTIVE_SOLVERS}."
             )
         if self.substeps > MAX_SUBSTEPS:
-            # the fixed steps of an interval are unrolled into the compiled program
             raise ValueError(
                 f"`substeps` must be at most {MAX_SUBSTEPS}, got {self.substeps}; for finer "
                 "steps use `adaptive = true`."
@@ -342,7 +343,9 @@ def _record(loop: ClosedLoop, t: Array, x: LoopState, s: Signals) -> dict[str, A
 
 
 def _interval(loop, config, solver, term, vf, t0, x, held):
-    """Advance ``x`` over ``[t0, t0 + Ts]`` with ``held`` fixed. Returns ``(x, ok)``."""
+    """Advance ``x`` over ``[t0, t0 + Ts]`` with ``held`` fixed. Returns ``(x, ok)``.
+    The vector field's ``args`` are ``(held, t_end)``: stages at ``t_end``, the step's
+    end, take the inputs' left limits (:mod:`._command`)."""
     Ts = loop.sample_period
     dt = Ts / config.substeps
     if config.adaptive:
@@ -353,7 +356,7 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
             t0 + Ts,
             dt,
             x,
-            args=held,
+            args=(held, t0 + Ts),  # the steps inside the interval have no switch to meet
             stepsize_controller=diffrax.PIDController(rtol=config.rtol, atol=config.atol),
             saveat=diffrax.SaveAt(t1=True),
             max_steps=config.max_steps,
@@ -363,17 +366,42 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
         return x1, sol.result == diffrax.RESULTS.successful
     tableau = tableau_of(config.solver)
     if tableau is not None and config.stepper == "unrolled":
-        for j in range(config.substeps):
-            x = explicit_rk_step(tableau, vf, t0 + j * dt, dt, x, held)
-        return x, jnp.array(True)
-    state = solver.init(term, t0, t0 + dt, x, held)
-    ok = jnp.array(True)
-    for j in range(config.substeps):
+
+        def rk_step(j, x):
+            ta = t0 + j * dt
+            return explicit_rk_step(tableau, vf, ta, dt, x, (held, ta + dt))
+
+        return _substeps(config.substeps, rk_step, x), jnp.array(True)
+
+    def solver_step(j, carry):
+        x, state, ok = carry
         ta = t0 + j * dt
-        # eta jumps at t0, so the first step of the interval is told about the jump
-        x, _, _, state, res = solver.step(term, ta, ta + dt, x, held, state, made_jump=j == 0)
-        ok = ok & (res == diffrax.RESULTS.successful)
+        # eta jumps at t0; and an FSAL stage, taken with the left limits at ta, must not
+        # start the next step: every step is told of a jump
+        x, _, _, state, res = solver.step(
+            term, ta, ta + dt, x, (held, ta + dt), state, made_jump=True
+        )
+        return x, state, ok & (res == diffrax.RESULTS.successful)
+
+    state = solver.init(term, t0, t0 + dt, x, (held, t0 + dt))
+    x, _, ok = _substeps(config.substeps, solver_step, (x, state, jnp.array(True)))
     return x, ok
+
+
+#: fixed steps per sample interval unrolled into the compiled program; more run in a
+#: loop (an unrolled program grows with them: 1,000 substeps exhausted 24 GB compiling,
+#: found in session 21)
+UNROLLED_SUBSTEPS = 8
+
+
+def _substeps(n: int, step, carry, first: int = 0):
+    """``carry`` after ``step(j, carry)`` for ``j = first, ..., n - 1``: unrolled up to
+    :data:`UNROLLED_SUBSTEPS` steps, a ``fori_loop`` beyond (``j`` then traced)."""
+    if n <= UNROLLED_SUBSTEPS:
+        for j in range(first, n):
+            carry = step(j, carry)
+        return carry
+    return jax.lax.fori_loop(first, n, step, carry)
 
 
 def _block_scan(f, init, xs, length: int | None = None, *, blocks: int):
@@ -415,8 +443,10 @@ def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
     with ``u_end(keep)`` the controller output ``u(t_{k+1}^-)``."""
     x0, unravel = jax.flatten_util.ravel_pytree(loop.initial_state())
 
-    def vf(t, x, held):
-        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held))[0]
+    def vf(t, x, args):
+        held, t_end = args
+        left = after(t, t_end)  # a stage at the step's end
+        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held, left=left))[0]
 
     term = diffrax.ODETerm(vf)
 
@@ -426,7 +456,7 @@ def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
 
         def u_end(keep):
             t1 = t + loop.sample_period
-            return loop.signals(t1, unravel(jnp.where(keep, x_new, x)), held).u
+            return loop.signals(t1, unravel(jnp.where(keep, x_new, x)), held, left=True).u
 
         return x_new, ok, s, u_end
 
@@ -445,22 +475,32 @@ def _lowered_path(loop: ClosedLoop, config: SimulationConfig, tableau):
     def vf(t, s, cy):
         return low.rates(t, s, *cy)[0]
 
+    # a stage at a step's end takes the inputs' left limits (module doc of ._command)
+    ends = [bool(ci == 1.0) for ci in nodes]
+
     def advance(t, x, held):
         s0, c = low.start(x, held)
+        unrolled = config.substeps <= UNROLLED_SUBSTEPS
         # the command at every stage time (and t + Ts) in one vector operation: fewer,
         # not smaller, kernels per step; the times are those explicit_rk_step uses
-        times = [t + j * dt + ci * dt for j in range(config.substeps) for ci in nodes]
-        yc = loop.command(jnp.stack([*times, t + Ts]))
+        n = config.substeps if unrolled else 1  # a loop evaluates its own
+        times = [t + j * dt + ci * dt for j in range(n) for ci in nodes]
+        yc = loop.command(jnp.stack([*times, t + Ts]), left=np.array([*ends * n, True]))
         k0, sig = low.rates(t, s0, c, yc[0])
-        s = s0
-        for j in range(config.substeps):
-            per_stage = [(c, yc[j * len(nodes) + i]) for i in range(len(nodes))]
-            s = explicit_rk_step(
-                tableau, vf, t + j * dt, dt, s, None, k0 if j == 0 else None, per_stage
-            )
 
-        def u_end(keep):
-            return low.rates(t + Ts, _where(keep, s, s0), c, yc[-1])[1].u
+        def rk_step(j, s):
+            if isinstance(j, int) and j < n:
+                ycs = yc[j * len(nodes) : (j + 1) * len(nodes)]
+            else:
+                ycs = loop.command(t + j * dt + np.asarray(nodes) * dt, left=np.array(ends))
+            per_stage = [(c, ycs[i], ends[i]) for i in range(len(nodes))]
+            k = k0 if isinstance(j, int) and j == 0 else None
+            return explicit_rk_step(tableau, vf, t + j * dt, dt, s, None, k, per_stage)
+
+        s = _substeps(config.substeps, rk_step, rk_step(0, s0), first=1)
+
+        def u_end(keep):  # u(t_{k+1}^-): the left limits at t + Ts
+            return low.rates(t + Ts, _where(keep, s, s0), c, yc[-1], True)[1].u
 
         return low.finish(s, x.N, c), jnp.array(True), sig, u_end
 

@@ -128,6 +128,7 @@ _IMPLICIT = {
     "kvaerno5": diffrax.Kvaerno5,
 }
 SOLVERS: tuple[str, ...] = ("euler",) + tuple(_EXPLICIT) + tuple(_IMPLICIT)
+IMPLICIT_SOLVERS: tuple[str, ...] = tuple(_IMPLICIT)
 # solvers with an embedded error estimate, usable with an adaptive step
 ADAPTIVE_SOLVERS: tuple[str, ...] = tuple(s for s in SOLVERS if s not in ("rk4", "euler"))
 

@@ -116,10 +116,16 @@ class Perturbation:
                 raise ScenarioError(key, "uniform needs low and high, or relative")
             if self.relative is None and not self.low <= self.high:
                 raise ScenarioError(key, f"uniform needs low <= high, got {self.low} > {self.high}")
+            if self.relative is None and not _finite_or_traced(np.subtract, self.high, self.low):
+                # the draw low + (high - low) u would be inf (found in session 21)
+                raise ScenarioError(key, "uniform needs a finite high - low, which overflows here")
             if self.relative is not None and self.relative < 0:
                 raise ScenarioError(key, "relative must be >= 0")
         if self.kind == "normal" and self.std is None and self.relative is None:
             raise ScenarioError(key, "normal needs std, or relative")
+        if std is not None and not _finite_or_traced(np.multiply, std, 16.0):
+            # a normal draw lies within 9 std in float64; 16 std must not overflow
+            raise ScenarioError(f"{key}.std", f"is too large: 16 std overflows, got {std}")
         if self.kind in ("grid", "structural"):
             if isinstance(self.values, str) or not isinstance(
                 self.values, Sequence | np.ndarray | jax.Array
@@ -138,6 +144,14 @@ class Perturbation:
                 _check_structural(f"{key}.values", self.path, v)
         if self.kind != "structural" and self.path in STRUCTURAL:
             raise ScenarioError(key, f"{self.path} is structural: use kind = 'structural'")
+
+
+def _finite_or_traced(op, *args) -> bool:
+    """Whether ``op(*args)`` is finite; ``True`` for traced arguments (not known here)."""
+    if any(isinstance(a, jax.core.Tracer) for a in args):
+        return True
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.all(np.isfinite(op(*(np.asarray(a, float) for a in args)))))
 
 
 def default_perturbations(scenario: Scenario) -> list[Perturbation]:
@@ -314,10 +328,14 @@ def perturbation_list(perturbations: Any) -> list[Perturbation]:
     return items
 
 
+#: run indices are int32 (``fold_in(key, index)``, the results' ``index``)
+MAX_RUN_INDEX = 2**31 - 1
+
+
 def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int) -> SweepPlan:
     """Resolve paths (``plant.*``), grids and structural variants."""
     require_instance("scenario", scenario, Scenario)
-    require_int("n", n, 1)
+    require_int("n", n, 1, maximum=MAX_RUN_INDEX)
     perturbations = perturbation_list(perturbations)
     draws, grids, structural = [], [], []
     for p in perturbations:
@@ -550,7 +568,9 @@ class SweepResult:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         _atomic_savez(out / "runs.npz", **self.runs)
-        (out / "summary.json").write_text(json.dumps(self.summary, indent=2))
+        # strict JSON: a non-finite number (a drawn parameter, a statistic) is null
+        text = json.dumps(finite_or_none(self.summary), indent=2, allow_nan=False)
+        (out / "summary.json").write_text(text)
 
 
 def sweep(
@@ -613,7 +633,7 @@ def sweep(
     check_concrete(scenario)  # make_plan leaves it to its callers (objectives call it often)
     plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
-    require_int("first_index", first_index, 0)
+    require_int("first_index", first_index, 0, maximum=MAX_RUN_INDEX - n)
     require_seed("key", key)
     require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:
@@ -641,8 +661,14 @@ def sweep(
         fp = _fingerprint(scenario, perturbations, n, (key, first_index), asked, traces)
         manifest = out / "sweep.json"
         if manifest.exists() and resume:
-            old = json.loads(manifest.read_text())
-            if old.get("fingerprint") != fp:
+            try:
+                old = json.loads(manifest.read_text())
+            except ValueError as e:
+                raise ScenarioError(
+                    str(manifest),
+                    f"is not a sweep's manifest ({e}); use another --out or --no-resume",
+                ) from None
+            if not isinstance(old, dict) or old.get("fingerprint") != fp:
                 raise ScenarioError(
                     str(manifest),
                     "an existing sweep with other settings is in this folder; use another --out or --no-resume",

@@ -16,6 +16,7 @@ import json
 import math
 import numbers
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -43,7 +44,8 @@ from ._scenario import (
     unused_because,
 )
 from ._simulate import CHECKPOINTING, Result, Status, simulate
-from ._sweep import Perturbation, _get, _set, draw_varies, make_plan, perturbed
+from ._solvers import IMPLICIT_SOLVERS
+from ._sweep import MAX_RUN_INDEX, Perturbation, _get, _set, draw_varies, make_plan, perturbed
 
 # -- losses -----------------------------------------------------------------------------
 
@@ -212,6 +214,8 @@ def _inactive(scenario: Scenario, path: str) -> str | None:
         return "a step command has no period"
     if path == "command.period" and scenario.command.kind == "square":
         return "a square wave is piecewise constant in its period (zero gradient almost everywhere)"
+    if path in ("fault.time", "disturbance.input_step_time"):
+        return "it is a switch time, which the loop reads only through a comparison (zero gradient almost everywhere)"
     return None
 
 
@@ -268,6 +272,9 @@ def _resolve_tunables(scenario: Scenario, names: Sequence[str]) -> tuple[Scenari
             reason = "the compensator's matrices are given explicitly"
         if reason is None and path.startswith("network.") and path != "network.init_scale":
             reason = None if scenario.network.enabled else "the network is off"
+        if reason is None and path in ("observer.speed", "Q") and not scenario.network.enabled:
+            # E_hat (21) and P (22) feed only r, the adaptive laws' error signal
+            reason = "the network is off, and the error observer and Q only drive its adaptation"
         if reason:
             raise ScenarioError(name, f"{path} has no effect: {reason}")
         if path in PD_MATRICES:
@@ -483,12 +490,14 @@ class Objective(eqx.Module):
             # what resolve_tunables refuses (a switched-off setting: a silent zero
             # gradient) is refused here too, for tunables made for another scenario
             _resolve_tunables(self.scenario, [t.path for t in self.tunables])
-        require_int("batch", self.batch, 0)
+        require_int("batch", self.batch, 0, maximum=MAX_RUN_INDEX)
         require_seed("key", self.key)
         if not isinstance(self.weights, LossWeights):
             raise ScenarioError(
                 "weights", f"must be a LossWeights, got {type(self.weights).__name__}"
             )
+        if self.tunables:
+            self._check_loss_reads_the_tunables()
         if self.robust not in ("mean", "cvar"):
             raise ScenarioError("robust", f"must be 'mean' or 'cvar', got {self.robust!r}")
         if self.robust == "cvar" and not self.batch:
@@ -509,6 +518,28 @@ class Objective(eqx.Module):
                 "design",
                 f"is given, but {fed!r} feeds the design, whose derivative would then be "
                 "a silent zero; leave `design` as None",
+            )
+
+    def _check_loss_reads_the_tunables(self):
+        # what the loss terms cannot see has an exactly zero gradient
+        w = self.weights
+        if not any((w.ise, w.itae, w.effort, w.weight_norm)):
+            raise ScenarioError(
+                "weights",
+                "ise, itae, effort and weight_norm are all 0: the loss is the divergence "
+                "penalty alone, piecewise constant in the parameters (zero gradient almost "
+                "everywhere); give one of them a weight",
+            )
+        paths = {t.path for t in self.tunables}
+        if (
+            "network.init_scale" in paths
+            and not self.scenario.network.enabled
+            and not w.weight_norm
+        ):
+            raise ScenarioError(
+                "network.init_scale",
+                "has no effect: the network is off, so N0 is read only by the weight-norm "
+                "penalty, whose weight is 0",
             )
 
     def _feeds_design(self) -> str | None:
@@ -647,6 +678,26 @@ def _treeverse(objective: Objective) -> bool:
     return objective.checkpoints is not None and objective.checkpointing == "treeverse"
 
 
+def _no_forward_mode(objective: Objective) -> str | None:
+    """Why forward mode cannot differentiate ``objective`` (``None``: it can). Forward
+    mode runs on the lowered fixed-step path (and Euler's); diffrax's own loops, its
+    step and the implicit solvers' root finders are ``custom_vjp`` functions, which have
+    no forward-mode rule."""
+    sim = objective.scenario.simulation
+    if _treeverse(objective):
+        return (
+            "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
+            "Objective (treeverse has no forward-mode rule)"
+        )
+    if sim.adaptive:
+        return "forward mode needs fixed steps: `simulation.adaptive` is true (diffrax's adaptive loop has no forward-mode rule)"
+    if sim.solver in IMPLICIT_SOLVERS:
+        return f"forward mode needs an explicit solver: `simulation.solver` is {sim.solver!r} (its root finder has no forward-mode rule)"
+    if sim.stepper == "diffrax" and sim.solver != "euler":
+        return "forward mode needs `simulation.stepper = 'unrolled'` (diffrax's own Runge-Kutta step has no forward-mode rule)"
+    return None
+
+
 def resolve_mode(
     objective: Objective, mode: Literal["reverse", "forward", "auto"]
 ) -> Literal["reverse", "forward"]:
@@ -659,9 +710,10 @@ def resolve_mode(
     mode
         ``"reverse"`` or ``"forward"`` (returned as they are), or ``"auto"``: forward
         mode for at most :data:`FORWARD_MAX_SCALARS` tuned scalars, unless the
-        objective uses treeverse checkpointing (no forward-mode rule); reverse mode
-        otherwise. ``"auto"`` does not look at the checkpoints, which forward mode
-        does not use.
+        objective cannot be differentiated in forward mode (treeverse checkpointing,
+        adaptive steps, an implicit solver or the ``"diffrax"`` stepper: they have no
+        forward-mode rule); reverse mode otherwise. ``"auto"`` does not look at the
+        checkpoints, which forward mode does not use.
 
     Returns
     -------
@@ -677,7 +729,8 @@ def resolve_mode(
     if mode != "auto":
         return mode
     n = sum(t.size for t in objective.tunables)
-    return "forward" if n <= FORWARD_MAX_SCALARS and not _treeverse(objective) else "reverse"
+    few = n <= FORWARD_MAX_SCALARS
+    return "forward" if few and _no_forward_mode(objective) is None else "reverse"
 
 
 def _for_mode(objective: Objective, mode: str) -> Objective:
@@ -686,11 +739,9 @@ def _for_mode(objective: Objective, mode: str) -> Objective:
     form (``SimulationConfig.differentiation``)."""
     if mode == "reverse":
         return objective
-    if _treeverse(objective):
-        raise ValueError(
-            "forward mode needs `checkpoints=None` or `checkpointing='blocks'` in the "
-            "Objective (treeverse has no forward-mode rule)"
-        )
+    why = _no_forward_mode(objective)
+    if why is not None:
+        raise ValueError(f"`mode`: {why}; use mode='reverse'")
     sc = objective.scenario
     sim = dataclasses.replace(sc.simulation, differentiation="forward")
     # tree_at, not replace: the objective is checked already (its __check_init__)
@@ -892,6 +943,15 @@ class TuneResult:
     mode: Literal["reverse", "forward"] = "reverse"
 
 
+def _optimizer_probe(optimizer: optax.GradientTransformation, theta) -> np.ndarray:
+    """The optimizer's first update of ``theta`` for a fixed gradient: what a resumed run
+    compares, since an optax transformation (its learning rate) cannot be inspected."""
+    g = jax.tree_util.tree_map(lambda a: jnp.full_like(a, 0.5), theta)
+    updates, _ = optimizer.update(g, optimizer.init(theta), theta)
+    leaves = jax.tree_util.tree_leaves(updates)
+    return np.concatenate([np.ravel(np.asarray(u, float)) for u in leaves])
+
+
 def tune(
     objective: Objective,
     *,
@@ -961,6 +1021,7 @@ def tune(
     fingerprint = _fingerprint(objective)
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
+    probe = _optimizer_probe(optimizer, theta)
     history: dict[str, list] = {"loss": [], "params": [], "grad_norm": [], "wall_s": []}
     start = 0
     paths = [t.path for t in objective.tunables]
@@ -971,44 +1032,65 @@ def tune(
         out.mkdir(parents=True, exist_ok=True)
         state_file = out / "state.npz"
         if resume and state_file.exists():
-            with np.load(state_file, allow_pickle=False) as f:
-                saved = json.loads(str(f["params"])) if "params" in f.files else None
-                if saved is not None and saved != paths:
-                    raise ScenarioError(
-                        "out",
-                        f"{state_file} belongs to a run tuning {saved}, not {paths}; "
-                        "resume with the same parameters, or start afresh (no resume, "
-                        "or another folder)",
-                    )
-                # a resumed run keeps its mode, so that it continues bit for bit (files
-                # from before the mode was saved: reverse, the only mode then)
-                saved_mode = str(f["mode"]) if "mode" in f.files else "reverse"
-                if saved_mode not in ("reverse", "forward"):
-                    raise ScenarioError("out", f"{state_file} holds an unknown mode {saved_mode!r}")
-                if saved_mode != mode and requested != "auto":
-                    raise ScenarioError(
-                        "mode",
-                        f"{state_file} was tuned in {saved_mode} mode, not {mode}; resume "
-                        f"with mode {saved_mode!r} (or 'auto'), or start afresh",
-                    )
-                mode = saved_mode
-                # files from before the objective was saved are not checked
-                saved_obj = json.loads(str(f["objective"])) if "objective" in f.files else {}
-                for name, v in saved_obj.items():
-                    if fingerprint.get(name) != v:
+            try:
+                with np.load(state_file, allow_pickle=False) as f:
+                    saved = json.loads(str(f["params"])) if "params" in f.files else None
+                    if saved is not None and saved != paths:
                         raise ScenarioError(
-                            name,
-                            f"{state_file} was tuned with another {name} of the objective; "
-                            "resume with the same scenario and objective, or start afresh",
+                            "out",
+                            f"{state_file} belongs to a run tuning {saved}, not {paths}; "
+                            "resume with the same parameters, or start afresh (no resume, "
+                            "or another folder)",
                         )
-                flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
-                start = int(f["step"])
-                # the history travels in the same atomic file as theta, so a kill between
-                # two writes cannot leave them a step apart (older files: history.json)
-                if "history" in f.files:
-                    history = json.loads(str(f["history"]))
-                else:
-                    history = json.loads((out / "history.json").read_text())
+                    # a resumed run keeps its mode, so that it continues bit for bit (files
+                    # from before the mode was saved: reverse, the only mode then)
+                    saved_mode = str(f["mode"]) if "mode" in f.files else "reverse"
+                    if saved_mode not in ("reverse", "forward"):
+                        raise ScenarioError(
+                            "out", f"{state_file} holds an unknown mode {saved_mode!r}"
+                        )
+                    if saved_mode != mode and requested != "auto":
+                        raise ScenarioError(
+                            "mode",
+                            f"{state_file} was tuned in {saved_mode} mode, not {mode}; resume "
+                            f"with mode {saved_mode!r} (or 'auto'), or start afresh",
+                        )
+                    mode = saved_mode
+                    # files from before the objective was saved are not checked
+                    saved_obj = json.loads(str(f["objective"])) if "objective" in f.files else {}
+                    for name, v in saved_obj.items():
+                        if fingerprint.get(name) != v:
+                            raise ScenarioError(
+                                name,
+                                f"{state_file} was tuned with another {name} of the objective; "
+                                "resume with the same scenario and objective, or start afresh",
+                            )
+                    # files from before the probe was saved are not checked
+                    if "optimizer_probe" in f.files and not np.allclose(
+                        f["optimizer_probe"], probe, rtol=1e-9, atol=0
+                    ):
+                        raise ScenarioError(
+                            "optimizer",
+                            f"{state_file} was tuned with another optimizer (or learning "
+                            "rate); resume with the same one, or start afresh",
+                        )
+                    flat = [jnp.asarray(f[f"leaf_{i}"]) for i in range(int(f["n_leaves"]))]
+                    start = int(f["step"])
+                    # the history travels in the same atomic file as theta, so a kill between
+                    # two writes cannot leave them a step apart (older files: history.json)
+                    if "history" in f.files:
+                        history = json.loads(str(f["history"]))
+                    else:
+                        history = json.loads((out / "history.json").read_text())
+            except ScenarioError:
+                raise
+            except (KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+                # not a state this function wrote (another command's file, a truncation)
+                raise ScenarioError(
+                    "out",
+                    f"{state_file} cannot be read as a tuning state ({type(e).__name__}: "
+                    f"{one_line(str(e), 80)}); start afresh (no resume, or another folder)",
+                ) from None
             treedef = jax.tree_util.tree_structure((theta, opt_state))
             if treedef.num_leaves != len(flat):
                 raise ScenarioError(
@@ -1062,6 +1144,7 @@ def tune(
                 params=np.asarray(json.dumps(paths)),
                 mode=np.asarray(mode),
                 objective=np.asarray(json.dumps(fingerprint)),
+                optimizer_probe=probe,
                 **{f"leaf_{j}": np.asarray(v) for j, v in enumerate(leaves)},
             )
             (out / "state.tmp.npz").replace(out / "state.npz")

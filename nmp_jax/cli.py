@@ -206,7 +206,9 @@ def cmd_reproduce(args) -> int:
         "scenario": args.config or "nmp_jax/examples/cdc2002.toml",
         "wall_time_s": round(time.perf_counter() - t0, 2),
     }
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    (out / "metrics.json").write_text(
+        json.dumps(finite_or_none(summary), indent=2, allow_nan=False)
+    )
     for name, r in runs.items():
         print(_describe(name, r))
     print(

@@ -133,6 +133,10 @@ CLI_BAD_ARGS = [
     ("sweep-seed-huge", ["sweep", "--config", "{cfg}", "--n", "2", "--seed", "100000000000000000000000", "--out", "{tmp}/s"], "seed:"),
     ("sweep-seed-negative", ["sweep", "--config", "{cfg}", "--n", "2", "--seed", "-1", "--out", "{tmp}/s"], "seed:"),
     ("simulate-out-folder", ["simulate", "--config", "{cfg}", "--out", "{tmp}"], "--out: "),
+    # found by a review in session 21 (an internal error, exit 1, before)
+    ("tune-batch-huge", ["tune", "--config", "{cfg}", "--params", "F", "--batch", "100000000000000000000", "--out", "{tmp}/t"], "batch:"),
+    ("sweep-n-huge", ["sweep", "--config", "{cfg}", "--n", "100000000000000000000", "--out", "{tmp}/s"], "n:"),
+    ("tune-forward-adaptive", ["tune", "--config", "{adaptive}", "--params", "F", "--mode", "forward", "--out", "{tmp}/t"], "simulation.adaptive"),
 ]  # fmt: skip
 
 #: (id, sweep file, what the one-line message names): wrong types and values in a sweep
@@ -159,6 +163,9 @@ CLI_BAD_SWEEPS = [
     ("speed-negative", "[[perturbation]]\npath = 'observer.speed'\nlow = -1.0\nhigh = 0.5\n", "observer.speed: must be > 0"),
     ("k-grid-negative", "[[perturbation]]\npath = 'network.k'\nkind = 'grid'\nvalues = [0.0, -0.1]\n", "reaches -0.1"),
     ("seed-negative", "[[perturbation]]\npath = 'network.init_seed'\nlow = -5\nhigh = -1\n", "network.init_seed: must lie in [0, 2**31)"),
+    # found by a review in session 21: every draw was inf, counted as a divergence
+    ("spread-overflows", "[[perturbation]]\npath = 'plant.z1_z1'\nlow = -1.7e308\nhigh = 1.7e308\n", "finite high - low"),
+    ("std-overflows", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'normal'\nstd = 1e308\n", ".std: is too large"),
 ]  # fmt: skip
 
 
@@ -174,7 +181,11 @@ def test_cli_rejects_bad_arguments_in_one_line(name, argv, names, tmp_path, caps
     grid.write_text("[[perturbation]]\npath = 'network.F'\nkind = 'grid'\nvalues = [1, 2]\n")
     seed7 = tmp_path / "seed7.toml"
     seed7.write_text("[sweep]\nn = 7\n[[perturbation]]\npath = 'plant.*'\nrelative = 0.1\n")
-    fmt = dict(tmp=tmp_path, cfg=cfg, sweep=bad_sweep, seed=bad_seed, grid=grid, seed7=seed7)
+    adaptive = tmp_path / "adaptive.toml"
+    sim = {**SHORT["simulation"], "solver": "dopri5", "adaptive": True}
+    adaptive.write_text(to_toml({**SHORT, "simulation": sim}))
+    fmt = dict(tmp=tmp_path, cfg=cfg, sweep=bad_sweep, seed=bad_seed, grid=grid, seed7=seed7,
+               adaptive=adaptive)  # fmt: skip
     argv = [a.format(**fmt) for a in argv]
     rc, err = _cli(argv, capsys)
     assert rc == 2
@@ -198,6 +209,35 @@ def test_cli_rejects_bad_sweep_files_in_one_line(name, text, names, tmp_path, ca
     assert not (tmp_path / "s" / "chunks").exists() or not any(
         (tmp_path / "s" / "chunks").iterdir()
     )
+
+
+@pytest.mark.parametrize(
+    "command,file,content",
+    [
+        ("sweep", "sweep.json", "garbage"),
+        ("sweep", "sweep.json", "[1, 2]"),
+        ("tune", "state.npz", "garbage"),
+        ("tune", "state.npz", None),  # another command's npz (a trajectory)
+    ],
+)
+def test_cli_names_an_unreadable_file_it_would_resume_from(
+    command, file, content, tmp_path, capsys
+):
+    # found by a review in session 21: a bare JSON or numpy message, or an internal
+    # error (KeyError), that did not name the file
+    cfg, out = tmp_path / "short.toml", tmp_path / "out"
+    cfg.write_text(to_toml(SHORT))
+    out.mkdir()
+    if content is None:
+        np.savez(out / file, t=np.zeros(3), y=np.zeros(3))
+    else:
+        (out / file).write_text(content)
+    tail = ["--n", "2"] if command == "sweep" else ["--params", "F", "--steps", "1"]
+    argv = [command, "--config", str(cfg), *tail, "--no-progress", "--out", str(out)]
+    rc, err = _cli(argv, capsys)
+    assert rc == 2
+    line = _one_clean_line(err)
+    assert line.startswith("nmp-jax: error: ") and str(out / file) in line, line
 
 
 def test_cli_unexpected_error_is_one_line_unless_asked(monkeypatch, tmp_path, capsys):

@@ -567,3 +567,104 @@ def test_block_checkpointing_with_recorded_samples_equals_the_plain_scan():
         )
     assert grads[0] != 0.0
     np.testing.assert_allclose(grads[1], grads[0], rtol=1e-12)
+
+
+def test_command_limits_at_a_switch_survive_rounding():
+    # the square wave of period 20 switches to -1 at 10 s and back to +1 at 20 s; the
+    # times k Ts and (k - 1) Ts + Ts that meet a switch are rounded either side of it
+    sq = nj.Command("square", 1.0, 20.0)
+    for T, before, after_ in ((10.0, 1.0, -1.0), (20.0, -1.0, 1.0)):
+        for t in (np.nextafter(T, 0.0), T, np.nextafter(T, 99.0)):
+            assert float(sq(jnp.float64(t))) == after_, (T, t)
+            assert float(sq(jnp.float64(t), left=True)) == before, (T, t)
+        # away from the switch both sides are the value there
+        assert float(sq(jnp.float64(T - 1e-6), left=True)) == before
+        assert float(sq(jnp.float64(T + 1e-6), left=False)) == after_
+    step = nj.Command("step", 2.0)
+    assert [float(step(jnp.float64(0.0), left=lf)) for lf in (False, True)] == [2.0, 0.0]
+    sine = nj.Command("sine", 1.0, 3.0)  # continuous: both limits are its value
+    t = jnp.float64(0.7)
+    assert float(sine(t, left=True)) == float(sine(t))
+    assert float(sine(t)) == pytest.approx(np.sin(2 * np.pi * 0.7 / 3.0), rel=1e-14)
+
+
+#: a switch on a sample instant (a fixed step's end) of each kind: the square command
+#: (every 0.2 s), a step of the input disturbance, a fault
+SWITCHES = {
+    "command": dict(command=nj.Command("square", 1.0, 0.4)),
+    "input_step": dict(disturbance=nj.DisturbanceConfig(input_step=0.3, input_step_time=0.5)),
+    "fault": dict(fault=nj.FaultConfig(coefficient="z1_z1", value=1.2, time=0.3)),
+}
+
+
+def _switched(kinds, **sim):
+    kw = {k: v for kind in kinds for k, v in SWITCHES[kind].items()}
+    sc = paper_scenario(t1=1.0, **kw)
+    return simulate_scenario(dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, **sim)))  # fmt: skip
+
+
+def _max_diff(a, b) -> float:
+    return max(
+        float(np.max(np.abs(np.asarray(getattr(a, n)) - np.asarray(getattr(b, n)))))
+        for n in ("y", "u", "u_nn")
+    )
+
+
+#: adaptive steps inside each interval (which has no switch inside): the reference
+_ACCURATE = dict(solver="dopri5", adaptive=True, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("kind", SWITCHES)
+def test_fixed_steps_keep_their_order_across_a_switch_on_a_step_end(kind):
+    # A step integrates the inputs on its open interval: a stage at its end takes their
+    # left limits (nmp_jax._command), so RK4 stays fourth order across a switch there.
+    # Before session 21 that stage took the new values: an error of order h per switch
+    # (3.3e-3 in y at 10 s in the paper's example), halved with h (measured here: error
+    # ratios 2.00 for each kind, and 6e-3, 2.4e-3, 4.3e-5 at one step per interval).
+    ref = _switched([kind], **_ACCURATE)
+    e1 = _max_diff(_switched([kind], solver="rk4"), ref)
+    e2 = _max_diff(_switched([kind], solver="rk4", substeps=2), ref)
+    assert e1 < 1e-5  # measured 2.6e-8, 3.3e-6, 1.6e-8
+    assert e1 / e2 > 10  # fourth order: 16 (measured 16.0-16.2)
+
+
+def test_every_path_takes_the_left_limits_at_a_step_end():
+    kinds = list(SWITCHES)
+    ref = _switched(kinds, **_ACCURATE)
+    lowered = _switched(kinds, solver="rk4")
+    # the flat state's path, through diffrax's own RK4 step
+    flat = _switched(kinds, solver="rk4", stepper="diffrax")
+    assert _max_diff(flat, lowered) < 1e-12
+    # an FSAL method: its last stage, at the step's end, must not start the next step
+    dopri = [_switched(kinds, solver="dopri5", stepper=s) for s in ("unrolled", "diffrax")]
+    assert _max_diff(dopri[0], ref) < 1e-6  # measured 2.0e-8; 1e-3 before
+    assert _max_diff(dopri[1], dopri[0]) < 1e-12
+
+
+@pytest.mark.parametrize("stepper", ["unrolled", "diffrax"])
+def test_many_substeps_run_in_a_loop_with_the_unrolled_steps_numbers(stepper, monkeypatch):
+    # an interval's fixed steps are unrolled into the program up to UNROLLED_SUBSTEPS
+    # and looped beyond: 1,000 substeps, which the scenario check accepts, exhausted
+    # 24 GB compiling when every step was unrolled (found by a review in session 21).
+    # The loop takes the same steps: with the unrolling cut to 1, 4 substeps give the
+    # unrolled program's numbers (a horizon no other test compiles, so no cached
+    # program is reused)
+    sc = paper_scenario(
+        command=nj.Command("square", 1.0, 0.2),
+        simulation={"t1": 0.37, "substeps": 4, "stepper": stepper},
+    )
+    unrolled = simulate_scenario(sc)
+    monkeypatch.setattr(nj._simulate, "UNROLLED_SUBSTEPS", 1)
+    looped = simulate_scenario(dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=0.38)))  # fmt: skip
+    n = unrolled.y.shape[0]
+    for name in ("y", "u", "u_nn", "E_hat"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(looped, name))[:n], np.asarray(getattr(unrolled, name)),
+            rtol=0, atol=1e-13, err_msg=name,
+        )  # fmt: skip
+    if stepper == "unrolled":
+        monkeypatch.undo()
+        many = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, t1=0.02, substeps=1000))  # fmt: skip
+        r = simulate_scenario(many)
+        assert r.status_name == "finished"
+        np.testing.assert_allclose(np.asarray(r.y), np.asarray(unrolled.y)[:3], rtol=0, atol=1e-12)

@@ -125,6 +125,27 @@ def test_auto_mode_is_forward_for_a_handful_of_scalars(all_params):
     assert sum(t.size for t in obj.tunables) > FORWARD_MAX_SCALARS >= sum(t.size for t in tun)
 
 
+@pytest.mark.parametrize(
+    "sim,names",
+    [
+        (dict(solver="dopri5", adaptive=True), "simulation.adaptive"),
+        (dict(solver="kvaerno5"), "simulation.solver"),
+        (dict(solver="rk4", stepper="diffrax"), "simulation.stepper"),
+    ],
+)
+def test_forward_mode_is_refused_where_it_has_no_rule_and_auto_takes_reverse(sim, names):
+    # diffrax's adaptive loop, its own step and the implicit solvers' root finders are
+    # custom_vjp functions: jax.jvp of them is a TypeError from deep inside JAX, which
+    # the default `auto` mode reached for any handful of tuned numbers (found by a
+    # review in session 21)
+    sc, tun, theta = _fgk(0.05)
+    sc = dataclasses.replace(sc, simulation=dataclasses.replace(sc.simulation, **sim))
+    obj = Objective(sc, tun)
+    assert resolve_mode(obj, "auto") == "reverse"
+    with pytest.raises(ValueError, match=f"`mode`: .*{names}"):
+        gradient(obj, theta, mode="forward")
+
+
 def _fgk(t1):
     sc, tun = resolve_tunables(scenario(t1), ["F", "G", "k"])
     return sc, tuple(tun), initial_theta(sc, tun)
@@ -291,6 +312,15 @@ def test_resuming_with_other_parameters_names_the_folder(tmp_path, all_params):
     with pytest.raises(nj.ScenarioError) as info:
         tune(fewer, steps=2, optimizer=OPT, patience=None, out=tmp_path, progress=False)
     assert info.value.key == "out" and "state.npz" in str(info.value)
+    # another learning rate (found by a review in session 21: it continued silently, the
+    # history mixing two rates); the same one resumes
+    with pytest.raises(nj.ScenarioError, match="another optimizer") as info:
+        tune(obj, steps=2, optimizer=optax.adam(5.0), patience=None, out=tmp_path, progress=False)
+    assert info.value.key == "optimizer"
+    res = tune(
+        obj, steps=2, optimizer=optax.adam(0.05), patience=None, out=tmp_path, progress=False
+    )
+    assert len(res.history["loss"]) == 2
 
 
 def _cvar_objective():
@@ -405,10 +435,23 @@ def test_cvar_closed_form():
         ({}, "disturbance.input_step", "never comes"),
         ({}, "fault.value", "no fault"),
         ({"square": True}, "command.period", "piecewise constant"),
+        # found by a review in session 21: each ran with a gradient of exactly 0
+        ({"fault": True}, "fault.time", "switch time"),
+        ({"input_step": True}, "disturbance.input_step_time", "switch time"),
+        ({"network_off": True}, "speed", "network is off"),
+        ({"network_off": True}, "Q", "network is off"),
     ],
 )
 def test_untunable_parameters_are_named(overrides, name, match):
     sc = scenario(2.0)
+    if overrides.get("fault"):
+        sc = dataclasses.replace(sc, fault=nj.FaultConfig("z1_z1", 2.0, 1.0))
+    if overrides.get("input_step"):
+        sc = dataclasses.replace(
+            sc, disturbance=nj.DisturbanceConfig(input_step=0.5, input_step_time=1.0)
+        )
+    if overrides.get("network_off"):
+        sc = dataclasses.replace(sc, network=dataclasses.replace(sc.network, enabled=False))
     if overrides.get("square"):
         sc = dataclasses.replace(sc, command=dataclasses.replace(sc.command, kind="square"))
     if overrides.get("observer_K"):
@@ -421,6 +464,30 @@ def test_untunable_parameters_are_named(overrides, name, match):
     with pytest.raises(nj.ScenarioError, match=match) as e:
         resolve_tunables(sc, [name])
     assert name in str(e.value)
+
+
+def test_a_loss_that_cannot_see_the_tunables_is_refused():
+    # with the network off, the observer and Q reach no loss term: the loss does not
+    # move at all when they do (the reason speed and Q are refused then, above)
+    sc = scenario(2.0)
+    off = dataclasses.replace(sc, network=dataclasses.replace(sc.network, enabled=False))
+    losses = []
+    for speed in (2.0, 4.0):
+        s2 = dataclasses.replace(off, observer=dataclasses.replace(off.observer, speed=speed))
+        s2, tun = resolve_tunables(s2, ["lqr_R"])
+        losses.append(float(value(Objective(s2, tuple(tun)), initial_theta(s2, tun))))
+    assert losses[0] == losses[1]
+    # init_scale (N0) with the network off is read by the weight-norm penalty alone
+    s3, tun = resolve_tunables(off, ["init_scale"])
+    with pytest.raises(nj.ScenarioError, match="weight-norm penalty") as e:
+        Objective(s3, tuple(tun))
+    assert e.value.key == "network.init_scale"
+    Objective(s3, tuple(tun), LossWeights(weight_norm=1.0))  # read: accepted
+    # no term but the divergence penalty, which is piecewise constant
+    s4, tun = resolve_tunables(sc, ["F"])
+    with pytest.raises(nj.ScenarioError, match="all 0") as e:
+        Objective(s4, tuple(tun), LossWeights(ise=0.0))
+    assert e.value.key == "weights"
 
 
 def test_tune_keeps_the_best_iterate(tmp_path, all_params):

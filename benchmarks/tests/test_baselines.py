@@ -21,7 +21,8 @@ from benchmarks import report  # noqa: E402
 from benchmarks.measure import hand_flops, max_abs_diff  # noqa: E402
 from nmp_jax._sweep import nominal_scenario  # noqa: E402
 
-T1 = 2.0  # s: 200 sample intervals, the ring buffer (41 samples) wraps several times
+T1 = 10.5  # s: the ring buffer (41 samples) wraps many times, and the square wave
+# switches at 10 s, on a step's end (its left limit there, README "Semantics")
 
 
 def _scenario(t1: float = T1, **sim) -> nj.Scenario:
