@@ -20,10 +20,10 @@ from ._fields import numeric
 CommandKind = Literal["step", "square", "sine"]
 COMMAND_KINDS: tuple[str, ...] = ("step", "square", "sine")
 
-#: a switch within this many ulps of ``t`` (relative to ``max(1, |t|)``) counts as at
-#: ``t``: times such as ``t_k + h`` are rounded, and a switch they meet must not fall on
-#: the wrong side of them
-SWITCH_ULPS = 16
+#: a switch within this many ulps of ``t`` counts as at ``t``: times such as ``t_k + h``
+#: are rounded, and a switch they meet must not fall on the wrong side of them (a few
+#: ulps of ``t``, so that in float32 too the tolerance stays far below a step)
+SWITCH_ULPS = 4
 
 
 def _time(t: ArrayLike) -> Array:
@@ -32,7 +32,7 @@ def _time(t: ArrayLike) -> Array:
 
 
 def _switch_tol(t: Array) -> Array:
-    return SWITCH_ULPS * jnp.finfo(t.dtype).eps * jnp.maximum(1.0, jnp.abs(t))
+    return SWITCH_ULPS * jnp.finfo(t.dtype).eps * jnp.abs(t)
 
 
 def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
@@ -51,7 +51,7 @@ def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
     """
     t = _time(t)
     tol = _switch_tol(t)
-    return t + jnp.where(left, -tol, tol) >= T
+    return jnp.where(left, t - tol > T, t + tol >= T)
 
 
 class Command(eqx.Module):
@@ -83,9 +83,12 @@ class Command(eqx.Module):
         if self.kind == "step":
             return jnp.where(after(t, 0.0, left=left), A, jnp.zeros_like(A))
         if self.kind == "square":
-            # the phase of a time just inside the side asked for: a switch within the
-            # tolerance of t counts as at t
-            tol = _switch_tol(t)
-            phase = jnp.mod(t + jnp.where(left, -tol, tol), self.period)
-            return jnp.where(phase < 0.5 * self.period, A, -A)
+            # +A on [0, P/2) of each period: the right limit at phase p is +A for p < P/2,
+            # the left limit for p in (0, P/2] (a phase of 0 is P from the left); a
+            # switch within the tolerance of t counts as at t
+            P, tol = self.period, _switch_tol(t)
+            right = jnp.mod(t + tol, P) < 0.5 * P
+            p_left = jnp.mod(t - tol, P)
+            left_value = (p_left > 0) & (p_left <= 0.5 * P)
+            return jnp.where(jnp.where(left, left_value, right), A, -A)
         return A * jnp.sin(2 * jnp.pi * t / self.period)  # continuous: both limits

@@ -28,7 +28,6 @@ import numpy as np
 from jaxtyping import Array
 
 from ._closed_loop import ETA_NAME, ClosedLoop, LoopState, Signals
-from ._command import after
 from ._fields import require_instance, static_problem, strongly_typed
 from ._lowered import lower
 from ._sharding import auto_axes_when_explicit
@@ -356,7 +355,9 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
             t0 + Ts,
             dt,
             x,
-            args=(held, t0 + Ts),  # the steps inside the interval have no switch to meet
+            # the interval's end takes the left limits; a switch inside the interval is
+            # met by the step-size controller
+            args=(held, t0 + Ts),
             stepsize_controller=diffrax.PIDController(rtol=config.rtol, atol=config.atol),
             saveat=diffrax.SaveAt(t1=True),
             max_steps=config.max_steps,
@@ -364,14 +365,7 @@ def _interval(loop, config, solver, term, vf, t0, x, held):
         )
         x1 = jax.tree_util.tree_map(lambda a: a[-1], sol.ys)
         return x1, sol.result == diffrax.RESULTS.successful
-    tableau = tableau_of(config.solver)
-    if tableau is not None and config.stepper == "unrolled":
-
-        def rk_step(j, x):
-            ta = t0 + j * dt
-            return explicit_rk_step(tableau, vf, ta, dt, x, (held, ta + dt))
-
-        return _substeps(config.substeps, rk_step, x), jnp.array(True)
+    # (fixed-step explicit tableaus with the unrolled stepper take the lowered path)
 
     def solver_step(j, carry):
         x, state, ok = carry
@@ -443,9 +437,13 @@ def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
     with ``u_end(keep)`` the controller output ``u(t_{k+1}^-)``."""
     x0, unravel = jax.flatten_util.ravel_pytree(loop.initial_state())
 
+    dt = loop.sample_period / config.substeps
+
     def vf(t, x, args):
         held, t_end = args
-        left = after(t, t_end)  # a stage at the step's end
+        # a stage at the step's end (no tableau has a node in (0.999, 1)); a time
+        # resolution coarser than that (float32 at very long horizons) blurs it
+        left = t >= t_end - 1e-3 * dt
         return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held, left=left))[0]
 
     term = diffrax.ODETerm(vf)

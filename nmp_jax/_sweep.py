@@ -633,7 +633,7 @@ def sweep(
     check_concrete(scenario)  # make_plan leaves it to its callers (objectives call it often)
     plan = make_plan(scenario, perturbations, n)
     require_int("chunk_size", chunk_size, 1)
-    require_int("first_index", first_index, 0, maximum=MAX_RUN_INDEX - n)
+    require_int("first_index", first_index, 0, maximum=MAX_RUN_INDEX - n + 1)
     require_seed("key", key)
     require_int("traces", traces, 1, optional=True)
     if first_index and plan.grids:

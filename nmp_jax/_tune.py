@@ -531,11 +531,16 @@ class Objective(eqx.Module):
                 "everywhere); give one of them a weight",
             )
         paths = {t.path for t in self.tunables}
-        if (
-            "network.init_scale" in paths
-            and not self.scenario.network.enabled
-            and not w.weight_norm
-        ):
+        net_off = not self.scenario.network.enabled
+        others = sorted(paths - {"network.init_scale"})
+        if net_off and not any((w.ise, w.itae, w.effort)) and others:
+            # the weights then stay at M0, N0: the penalty moves with N0 alone
+            raise ScenarioError(
+                others[0],
+                "has no effect: the network is off and the loss is the weight-norm penalty "
+                "alone, which only N0 (init_scale) moves",
+            )
+        if "network.init_scale" in paths and net_off and not w.weight_norm:
             raise ScenarioError(
                 "network.init_scale",
                 "has no effect: the network is off, so N0 is read only by the weight-norm "
@@ -1084,7 +1089,7 @@ def tune(
                         history = json.loads((out / "history.json").read_text())
             except ScenarioError:
                 raise
-            except (KeyError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            except (KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
                 # not a state this function wrote (another command's file, a truncation)
                 raise ScenarioError(
                     "out",

@@ -24,6 +24,8 @@ import numpy as np
 
 #: exit status when the run the command is for diverged or its solver failed
 EXIT_NOT_FINISHED = 3
+#: ``tune``'s held-out draws start this many indices past the training batch
+HELDOUT_OFFSET = 10_000
 
 
 def _can_still_set(option: str, explicit: bool) -> bool:
@@ -330,6 +332,14 @@ def cmd_tune(args) -> int:
         raise nj.ScenarioError("lr", f"must be a finite number > 0, got {args.lr}")
     if args.heldout < 0:
         raise nj.ScenarioError("heldout", f"must be >= 0, got {args.heldout}")
+    # the held-out draws follow the training batch (below): their indices must fit too
+    last = max(args.batch or 0, 1) + HELDOUT_OFFSET + args.heldout - 1
+    if args.heldout and last > nj._sweep.MAX_RUN_INDEX:
+        raise nj.ScenarioError(
+            "heldout",
+            f"draws up to index {last:,}, past {nj._sweep.MAX_RUN_INDEX:,}; give a smaller "
+            "--batch or --heldout",
+        )
     # checked before any work, so that a bad value costs nothing and writes nothing
     require_int("steps", args.steps, 1)
     require_int("patience", args.patience, 1, optional=True)
@@ -409,7 +419,7 @@ def cmd_tune(args) -> int:
         train = range(args.batch) if args.batch else ()
         report["heldout"] = evaluate_heldout(
             tuned_in, tuned, perturbations, args.heldout, key=args.seed,
-            first_index=max(args.batch, 1) + 10_000, training_indices=train,
+            first_index=max(args.batch, 1) + HELDOUT_OFFSET, training_indices=train,
         )  # fmt: skip
     (out / "report.json").write_text(json.dumps(finite_or_none(report), indent=2, allow_nan=False))
     print(

@@ -582,6 +582,15 @@ def test_command_limits_at_a_switch_survive_rounding():
         assert float(sq(jnp.float64(T + 1e-6), left=False)) == after_
     step = nj.Command("step", 2.0)
     assert [float(step(jnp.float64(0.0), left=lf)) for lf in (False, True)] == [2.0, 0.0]
+    # float32 (a review in session 21: a tolerance floored at 16 ulps of 1 was wider than
+    # a step of 1e-7 s): times near 0 keep their own few-ulp tolerance
+    fast = nj.Command("square", 1.0, 2e-6)
+    for t, right, left in ((0.0, 1.0, -1.0), (5e-7, 1.0, 1.0), (1e-6, -1.0, 1.0)):
+        assert float(fast(jnp.float32(t))) == right, t
+        assert float(fast(jnp.float32(t), left=True)) == left, t
+    t32 = np.nextafter(np.float32(10.0), np.float32(99.0))
+    assert float(sq(jnp.float32(t32), left=True)) == 1.0
+    assert not bool(nj._command.after(jnp.float32(0.0), 1e-6))
     sine = nj.Command("sine", 1.0, 3.0)  # continuous: both limits are its value
     t = jnp.float64(0.7)
     assert float(sine(t, left=True)) == float(sine(t))
@@ -639,6 +648,19 @@ def test_every_path_takes_the_left_limits_at_a_step_end():
     dopri = [_switched(kinds, solver="dopri5", stepper=s) for s in ("unrolled", "diffrax")]
     assert _max_diff(dopri[0], ref) < 1e-6  # measured 2.0e-8; 1e-3 before
     assert _max_diff(dopri[1], dopri[0]) < 1e-12
+    # nor inside an interval: a fault between samples, on a substep's end (a review in
+    # session 21: with FSAL kept after the first substep, 1e-8 apart)
+    mid = dict(fault=nj.FaultConfig(coefficient="z1_z1", value=1.2, time=0.305))
+    sc = paper_scenario(t1=0.5, substeps=2, **mid)
+    runs = [
+        simulate_scenario(
+            dataclasses.replace(
+                sc, simulation=dataclasses.replace(sc.simulation, solver="dopri5", stepper=s)
+            )
+        )  # fmt: skip
+        for s in ("unrolled", "diffrax")
+    ]
+    assert _max_diff(runs[1], runs[0]) < 1e-12
 
 
 @pytest.mark.parametrize("stepper", ["unrolled", "diffrax"])

@@ -483,6 +483,11 @@ def test_a_loss_that_cannot_see_the_tunables_is_refused():
         Objective(s3, tuple(tun))
     assert e.value.key == "network.init_scale"
     Objective(s3, tuple(tun), LossWeights(weight_norm=1.0))  # read: accepted
+    # ... and then nothing else moves that penalty (M, N stay at M0, N0)
+    s5, tun = resolve_tunables(off, ["lqr_R"])
+    with pytest.raises(nj.ScenarioError, match="weight-norm penalty") as e:
+        Objective(s5, tuple(tun), LossWeights(ise=0.0, weight_norm=1.0))
+    assert e.value.key == "compensator.lqr_R"
     # no term but the divergence penalty, which is piecewise constant
     s4, tun = resolve_tunables(sc, ["F"])
     with pytest.raises(nj.ScenarioError, match="all 0") as e:
