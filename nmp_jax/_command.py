@@ -51,6 +51,8 @@ def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
     """
     t = _time(t)
     tol = _switch_tol(t)
+    if isinstance(left, bool):  # known at trace time: one comparison
+        return t - tol > T if left else t + tol >= T
     return jnp.where(left, t - tol > T, t + tol >= T)
 
 
@@ -87,8 +89,11 @@ class Command(eqx.Module):
             # the left limit for p in (0, P/2] (a phase of 0 is P from the left); a
             # switch within the tolerance of t counts as at t
             P, tol = self.period, _switch_tol(t)
-            right = jnp.mod(t + tol, P) < 0.5 * P
-            p_left = jnp.mod(t - tol, P)
-            left_value = (p_left > 0) & (p_left <= 0.5 * P)
-            return jnp.where(jnp.where(left, left_value, right), A, -A)
+            if isinstance(left, bool):  # known at trace time: one side
+                p = jnp.mod(t - tol if left else t + tol, P)
+                plus = ((p > 0) & (p <= 0.5 * P)) if left else p < 0.5 * P
+            else:
+                p = jnp.mod(t + jnp.where(left, -tol, tol), P)  # just inside the side asked
+                plus = jnp.where(left, (p > 0) & (p <= 0.5 * P), p < 0.5 * P)
+            return jnp.where(plus, A, -A)
         return A * jnp.sin(2 * jnp.pi * t / self.period)  # continuous: both limits
