@@ -114,12 +114,12 @@ class Perturbation:
         if self.kind == "uniform":
             if self.relative is None and (self.low is None or self.high is None):
                 raise ScenarioError(key, "uniform needs low and high, or relative")
-            if self.relative is None and not self.low <= self.high:
+            if self.relative is None and not _holds(np.less_equal, self.low, self.high):
                 raise ScenarioError(key, f"uniform needs low <= high, got {self.low} > {self.high}")
             if self.relative is None and not _finite_or_traced(np.subtract, self.high, self.low):
                 # the draw low + (high - low) u would be inf (found in session 21)
                 raise ScenarioError(key, "uniform needs a finite high - low, which overflows here")
-            if self.relative is not None and self.relative < 0:
+            if self.relative is not None and not _holds(np.greater_equal, self.relative, 0.0):
                 raise ScenarioError(key, "relative must be >= 0")
         if self.kind == "normal" and self.std is None and self.relative is None:
             raise ScenarioError(key, "normal needs std, or relative")
@@ -152,6 +152,14 @@ def _finite_or_traced(op, *args) -> bool:
         return True
     with np.errstate(over="ignore", invalid="ignore"):
         return bool(np.all(np.isfinite(op(*(np.asarray(a, float) for a in args)))))
+
+
+def _holds(compare, *args) -> bool:
+    """``compare(*args)`` for every entry (vector settings take vector bounds); ``True``
+    for traced arguments (not known here)."""
+    if any(isinstance(a, jax.core.Tracer) for a in args):
+        return True
+    return bool(np.all(compare(*(np.asarray(a, float) for a in args))))
 
 
 def default_perturbations(scenario: Scenario) -> list[Perturbation]:

@@ -476,3 +476,18 @@ def test_a_vector_setting_is_drawn_and_summarised_entry_by_entry():
     np.testing.assert_allclose(
         [worst[f"plant_x0[{j}]"] for j in range(3)], p[worst["run"]], rtol=1e-15
     )
+
+
+def test_vector_bounds_are_compared_entry_by_entry():
+    # before session 21 a vector setting's `low <= high` raised numpy's bare "truth value
+    # of an array is ambiguous"
+    sc = dataclasses.replace(nj.Scenario(), plant_x0=np.zeros(3))
+    p = nj.Perturbation("plant_x0", "uniform", low=np.zeros(3), high=np.array([0.1, 0.2, 0.3]))
+    plan = nj._sweep.make_plan(sc, [p], 2)
+    x0 = np.asarray(nj._sweep.perturbed(sc, plan, 1, jax.random.PRNGKey(0))[0].plant_x0)
+    assert np.all((x0 >= 0) & (x0 <= [0.1, 0.2, 0.3]))
+    with pytest.raises(nj.ScenarioError, match="low <= high") as e:
+        nj.Perturbation("plant_x0", "uniform", low=np.array([0.0, 2.0, 0.0]), high=np.ones(3))
+    assert e.value.key == "perturbation 'plant_x0'"
+    with pytest.raises(nj.ScenarioError, match="relative must be >= 0"):
+        nj.Perturbation("plant_x0", "uniform", relative=np.array([0.1, -0.1, 0.1]))
