@@ -51,8 +51,7 @@ def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
     """
     t = _time(t)
     tol = _switch_tol(t)
-    if isinstance(left, bool):  # known at trace time: one comparison
-        return t - tol > T if left else t + tol >= T
+    # a side known at trace time is a constant select, which XLA folds
     return jnp.where(left, t - tol > T, t + tol >= T)
 
 
@@ -89,11 +88,7 @@ class Command(eqx.Module):
             # the left limit for p in (0, P/2] (a phase of 0 is P from the left); a
             # switch within the tolerance of t counts as at t
             P, tol = self.period, _switch_tol(t)
-            if isinstance(left, bool):  # known at trace time: one side
-                p = jnp.mod(t - tol if left else t + tol, P)
-                plus = ((p > 0) & (p <= 0.5 * P)) if left else p < 0.5 * P
-            else:
-                p = jnp.mod(t + jnp.where(left, -tol, tol), P)  # just inside the side asked
-                plus = jnp.where(left, (p > 0) & (p <= 0.5 * P), p < 0.5 * P)
+            p = jnp.mod(t + jnp.where(left, -tol, tol), P)  # just inside the side asked
+            plus = jnp.where(left, (p > 0) & (p <= 0.5 * P), p < 0.5 * P)
             return jnp.where(plus, A, -A)
         return A * jnp.sin(2 * jnp.pi * t / self.period)  # continuous: both limits

@@ -116,14 +116,16 @@ class Perturbation:
                 raise ScenarioError(key, "uniform needs low and high, or relative")
             if self.relative is None and not _holds(np.less_equal, self.low, self.high):
                 raise ScenarioError(key, f"uniform needs low <= high, got {self.low} > {self.high}")
-            if self.relative is None and not _finite_or_traced(np.subtract, self.high, self.low):
+            if self.relative is None and not _holds(
+                lambda h, lo: np.isfinite(h - lo), self.high, self.low
+            ):
                 # the draw low + (high - low) u would be inf (found in session 21)
                 raise ScenarioError(key, "uniform needs a finite high - low, which overflows here")
             if self.relative is not None and not _holds(np.greater_equal, self.relative, 0.0):
                 raise ScenarioError(key, "relative must be >= 0")
         if self.kind == "normal" and self.std is None and self.relative is None:
             raise ScenarioError(key, "normal needs std, or relative")
-        if std is not None and not _finite_or_traced(np.multiply, std, 16.0):
+        if std is not None and not _holds(lambda s: np.isfinite(16.0 * s), std):
             # a normal draw lies within 9 std in float64; 16 std must not overflow
             raise ScenarioError(f"{key}.std", f"is too large: 16 std overflows, got {std}")
         if self.kind in ("grid", "structural"):
@@ -146,20 +148,13 @@ class Perturbation:
             raise ScenarioError(key, f"{self.path} is structural: use kind = 'structural'")
 
 
-def _finite_or_traced(op, *args) -> bool:
-    """Whether ``op(*args)`` is finite; ``True`` for traced arguments (not known here)."""
+def _holds(test, *args) -> bool:
+    """``test(*args)`` for every entry (vector settings take vector bounds); ``True``
+    for traced arguments (not known here). Overflow in ``test`` is not a warning."""
     if any(isinstance(a, jax.core.Tracer) for a in args):
         return True
     with np.errstate(over="ignore", invalid="ignore"):
-        return bool(np.all(np.isfinite(op(*(np.asarray(a, float) for a in args)))))
-
-
-def _holds(compare, *args) -> bool:
-    """``compare(*args)`` for every entry (vector settings take vector bounds); ``True``
-    for traced arguments (not known here)."""
-    if any(isinstance(a, jax.core.Tracer) for a in args):
-        return True
-    return bool(np.all(compare(*(np.asarray(a, float) for a in args))))
+        return bool(np.all(test(*(np.asarray(a, float) for a in args))))
 
 
 def default_perturbations(scenario: Scenario) -> list[Perturbation]:

@@ -1026,7 +1026,8 @@ def tune(
     fingerprint = _fingerprint(objective)
     theta = initial_theta(objective.scenario, objective.tunables)
     opt_state = optimizer.init(theta)
-    probe = _optimizer_probe(optimizer, theta)
+    # saved with the state, and compared when it is resumed
+    probe = None if out is None else _optimizer_probe(optimizer, theta)
     history: dict[str, list] = {"loss": [], "params": [], "grad_norm": [], "wall_s": []}
     start = 0
     paths = [t.path for t in objective.tunables]
