@@ -86,7 +86,13 @@ class Perturbation:
         ``"grid"``: each value of ``values``; several grids form their Cartesian product
         (a 2-D grid gives a map). ``"structural"``: one compiled variant per value.
     low, high, relative, mean, std, values
-        The draw's parameters, as above.
+        The draw's parameters, as above. For a vector or matrix setting each may be a
+        number or an array of the setting's shape (entry by entry).
+    shared
+        For a random draw of a vector or matrix setting: ``False`` (the default) draws
+        every entry independently; ``True`` draws one number for all of them, so the
+        entries move together (a matrix scaled as a whole keeps its symmetry, and with
+        ``relative < 1`` its definiteness).
     """
 
     path: str
@@ -97,11 +103,16 @@ class Perturbation:
     mean: float | None = None
     std: float | None = None
     values: tuple | None = None
+    shared: bool = False
 
     def __post_init__(self):
         if not isinstance(self.path, str):
             raise ScenarioError("perturbation.path", f"must be a string, got {self.path!r}")
         key = f"perturbation {self.path!r}"
+        if not isinstance(self.shared, bool | np.bool_):
+            raise ScenarioError(f"{key}.shared", f"must be true or false, got {self.shared!r}")
+        if self.shared and self.kind not in ("uniform", "normal"):
+            raise ScenarioError(f"{key}.shared", "applies to random draws (uniform, normal) only")
         for name in ("low", "high", "relative", "mean", "std"):
             value = getattr(self, name)
             if value is not None:  # an array for a setting that is one
@@ -353,6 +364,7 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
     for path, p in draws:
         nominal = _get(scenario, path)
+        _check_draw_shapes(f"perturbation {p.path!r}", path, p, np.shape(nominal))
         if jnp.issubdtype(jnp.result_type(nominal), jnp.integer) and p.kind == "uniform":
             for name in ("low", "high"):
                 v = getattr(p, name)
@@ -377,43 +389,71 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     return SweepPlan(tuple(draws), tuple(grids), variants, n, shapes)
 
 
+def _check_draw_shapes(key: str, path: str, p: Perturbation, shape: tuple[int, ...]) -> None:
+    # each bound is a number or an array of the setting's shape (or one broadcasting to it)
+    for name in ("low", "high", "relative", "mean", "std"):
+        v = getattr(p, name)
+        if v is None:
+            continue
+        try:
+            fits = np.broadcast_shapes(np.shape(v), shape) == shape
+        except ValueError:
+            fits = False
+        if not fits:
+            raise ScenarioError(
+                f"{key}.{name}",
+                f"has shape {np.shape(v)}, which does not fit {path} (shape {shape})",
+            )
+
+
 def draw_varies(p: Perturbation, nominal: Any) -> bool:
     """Whether the random draw ``p`` of a setting whose nominal value is ``nominal`` can
     differ between runs (a zero spread draws one value for every run), branch for
     branch as :func:`_draw` draws. ``nominal`` traced or ``None`` (a real setting whose
     value is not known, such as a tuned one): a relative draw of it counts as varying."""
+
+    def some(x) -> bool:  # any entry (vector bounds, entry by entry)
+        return bool(np.any(np.asarray(x)))
+
     if nominal is not None and jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
         if p.kind != "uniform" or p.relative is not None:
             return True  # not a draw of an integer setting: `_draw` names it
-        return int(p.low) != int(p.high)
+        return some(np.asarray(p.low, int) != np.asarray(p.high, int))
     if p.kind == "uniform" and p.relative is None:
-        return p.high != p.low
+        return some(np.not_equal(p.high, p.low))
     if p.kind == "normal" and p.std is not None:
-        return p.std != 0
-    if p.relative == 0:
+        return some(np.not_equal(p.std, 0))
+    if not some(np.not_equal(p.relative, 0)):
         return False
     if nominal is None or isinstance(nominal, jax.core.Tracer):
         return True
-    return bool(np.any(np.asarray(nominal) != 0))
+    return some(np.not_equal(p.relative, 0) & np.not_equal(nominal, 0))
 
 
 def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
     dtype = jnp.result_type(nominal)
+    # one random number per entry of a vector setting, or one for all (`shared`)
+    shape = () if p.shared else jnp.shape(nominal)
     if jnp.issubdtype(dtype, jnp.integer):
         # integer settings (seeds): uniform integers in [low, high]
         if p.kind != "uniform" or p.relative is not None:
             raise ScenarioError(
                 p.path, "an integer setting takes kind = 'uniform' with low and high"
             )
-        return jax.random.randint(key, (), int(p.low), int(p.high) + 1, dtype)
-    if p.kind == "uniform":
-        u = jax.random.uniform(key, (), dtype)
+        v = jax.random.randint(
+            key, shape, np.asarray(p.low, int), np.asarray(p.high, int) + 1, dtype
+        )
+    elif p.kind == "uniform":
+        u = jax.random.uniform(key, shape, dtype)
         if p.relative is not None:
-            return nominal * (1 + p.relative * (2 * u - 1))
-        return p.low + (p.high - p.low) * u
-    mean = nominal if p.mean is None else p.mean
-    std = p.std if p.std is not None else p.relative * jnp.abs(nominal)
-    return mean + std * jax.random.normal(key, (), dtype)
+            v = nominal * (1 + p.relative * (2 * u - 1))
+        else:
+            v = p.low + (p.high - p.low) * u
+    else:
+        mean = nominal if p.mean is None else p.mean
+        std = p.std if p.std is not None else p.relative * jnp.abs(nominal)
+        v = mean + std * jax.random.normal(key, shape, dtype)
+    return jnp.broadcast_to(v, jnp.shape(nominal)).astype(dtype)
 
 
 def perturbed(

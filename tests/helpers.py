@@ -684,4 +684,10 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
     ("integer-draw-float", lambda: nj.sweep(
         _SC, [nj.Perturbation("network.init_seed", low=0.5, high=3.7)], 2), nj.ScenarioError,
      "perturbation 'network.init_seed'.low"),
+    # session 22: bounds of another shape than the setting (a broadcast error, or a
+    # scalar draw written into a vector setting)
+    ("draw-bound-misshapen", lambda: nj.sweep(
+        dataclasses.replace(_SC, plant_x0=np.zeros(3)),
+        [nj.Perturbation("plant_x0", low=np.zeros(2), high=np.ones(2))], 2),
+     nj.ScenarioError, "perturbation 'plant_x0'.low"),
 ]  # fmt: skip

@@ -166,6 +166,9 @@ CLI_BAD_SWEEPS = [
     # found by a review in session 21: every draw was inf, counted as a divergence
     ("spread-overflows", "[[perturbation]]\npath = 'plant.z1_z1'\nlow = -1.7e308\nhigh = 1.7e308\n", "finite high - low"),
     ("std-overflows", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'normal'\nstd = 1e308\n", ".std: is too large"),
+    # session 22: one draw for all of a vector setting's entries
+    ("shared-text", "[[perturbation]]\npath = 'plant.z1_z1'\nrelative = 0.1\nshared = 'yes'\n", ".shared: must be true or false"),
+    ("shared-grid", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = [1.0]\nshared = true\n", ".shared: applies to random draws"),
 ]  # fmt: skip
 
 

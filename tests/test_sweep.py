@@ -478,6 +478,57 @@ def test_a_vector_setting_is_drawn_and_summarised_entry_by_entry():
     )
 
 
+def _vector_draws(p: Perturbation, nominal: np.ndarray, n: int) -> np.ndarray:
+    # n runs' draws of the vector setting plant_x0, through the sweep's own `perturbed`
+    sc = dataclasses.replace(nj.Scenario(), plant_x0=nominal)
+    plan = nj._sweep.make_plan(sc, [p], n)
+    key = jax.random.PRNGKey(3)
+    one = lambda i: nj._sweep.perturbed(sc, plan, i, key)[0].plant_x0  # noqa: E731
+    return np.asarray(jax.vmap(one)(np.arange(n)))
+
+
+def test_a_vector_setting_draws_each_entry_independently():
+    # until session 22 one random number served every entry, so the entries moved
+    # together (correlation 1). Against the closed forms of U(-r, r) and N(m, s):
+    # mean 0 and variance r^2 / 3; mean m and std s; correlation 0 between entries.
+    n, r = 20_000, 0.3
+    nominal = np.array([1.0, -2.0, 0.5])
+    x = _vector_draws(Perturbation("plant_x0", relative=r), nominal, n)
+    u = x / nominal - 1
+    se = np.sqrt(r**4 / 5 / n)  # standard error of the sample variance of U(-r, r)
+    np.testing.assert_allclose(u.var(axis=0), r**2 / 3, atol=5 * se)
+    np.testing.assert_allclose(u.mean(axis=0), 0, atol=5 * r / np.sqrt(3 * n))
+    corr = np.corrcoef(u.T)[np.triu_indices(3, 1)]
+    np.testing.assert_array_less(np.abs(corr), 5 / np.sqrt(n))
+    std = np.array([0.1, 0.2, 0.4])
+    x = _vector_draws(Perturbation("plant_x0", "normal", std=std), nominal, n)
+    np.testing.assert_allclose(x.std(axis=0), std, rtol=5 / np.sqrt(2 * n))
+    np.testing.assert_allclose(x.mean(axis=0), nominal, atol=5 * std.max() / np.sqrt(n))
+    np.testing.assert_array_less(np.abs(np.corrcoef(x.T)[np.triu_indices(3, 1)]), 5 / np.sqrt(n))
+    # scalar bounds on a vector setting: every entry in [low, high], each its own draw
+    x = _vector_draws(Perturbation("plant_x0", low=-1.0, high=1.0), nominal, n)
+    assert x.shape == (n, 3) and np.all(np.abs(x) <= 1)
+    np.testing.assert_allclose(x.var(axis=0), 1 / 3, atol=5 * np.sqrt(1 / 5 / n))
+
+
+def test_a_shared_draw_moves_every_entry_together():
+    nominal = np.array([1.0, -2.0, 0.5])
+    x = _vector_draws(Perturbation("plant_x0", relative=0.3, shared=True), nominal, 50)
+    u = x / nominal - 1
+    np.testing.assert_allclose(u, np.repeat(u[:, :1], 3, axis=1), rtol=0, atol=1e-15)
+    assert np.all(np.abs(u) <= 0.3) and np.ptp(u[:, 0]) > 0.3  # it still varies by run
+    # a scalar setting's draw is the same with or without `shared`
+    sc = nj.Scenario()
+
+    def draws(shared):
+        plan = nj._sweep.make_plan(sc, [Perturbation("network.F", relative=0.2, shared=shared)], 4)
+        key = jax.random.PRNGKey(0)
+        return [float(nj._sweep.perturbed(sc, plan, i, key)[0].network.F) for i in range(4)]
+
+    f = draws(False)
+    assert draws(True) == f and len(set(f)) == 4
+
+
 def test_vector_bounds_are_compared_entry_by_entry():
     # before session 21 a vector setting's `low <= high` raised numpy's bare "truth value
     # of an array is ambiguous"
