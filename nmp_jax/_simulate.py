@@ -42,11 +42,14 @@ from ._solvers import (
 
 
 class Status(enum.IntEnum):
-    """How a run ended."""
+    """How a run ended. ``DESIGN_FAILED`` is a sweep's: a run whose drawn settings give a
+    design that fails a condition of :meth:`~nmp_jax.Design.checks` (it still runs, as
+    the batch does, but it is not a run of the method and is not counted as bounded)."""
 
     FINISHED = 0
     DIVERGED = 1
     SOLVER_FAILURE = 2
+    DESIGN_FAILED = 3
 
     @property
     def label(self) -> str:
@@ -301,7 +304,8 @@ class Result(eqx.Module):
 
     @property
     def status_name(self) -> str | np.ndarray:
-        """``"finished"``, ``"diverged"`` or ``"solver_failure"`` (an array if batched)."""
+        """``"finished"``, ``"diverged"``, ``"solver_failure"`` or (a sweep's)
+        ``"design_failed"``; an array if batched."""
         s = np.asarray(self.status)
         names = np.vectorize(lambda c: Status(int(c)).label, otypes=[object])(s)
         return str(names) if names.ndim == 0 else names.astype(str)

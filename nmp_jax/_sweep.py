@@ -430,6 +430,11 @@ def draw_varies(p: Perturbation, nominal: Any) -> bool:
     return some(np.not_equal(p.relative, 0) & np.not_equal(nominal, 0))
 
 
+#: matrix settings that must stay symmetric: Q of the Lyapunov equation (11), the LQR's
+#: state weight
+SYMMETRIC = ("Q", "compensator.lqr_Q")
+
+
 def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
     dtype = jnp.result_type(nominal)
     # one random number per entry of a vector setting, or one for all (`shared`)
@@ -453,7 +458,10 @@ def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
         mean = nominal if p.mean is None else p.mean
         std = p.std if p.std is not None else p.relative * jnp.abs(nominal)
         v = mean + std * jax.random.normal(key, shape, dtype)
-    return jnp.broadcast_to(v, jnp.shape(nominal)).astype(dtype)
+    v = jnp.broadcast_to(v, jnp.shape(nominal)).astype(dtype)
+    if p.path in SYMMETRIC:  # drawn above the diagonal, mirrored below
+        v = jnp.triu(v) + jnp.triu(v, 1).T
+    return v
 
 
 def perturbed(
@@ -538,14 +546,24 @@ def _paired_fn(
     config = _trace_config(scenario.simulation, scenario.sample_period, traces)
     d_nn, d_nom = (None, None) if designs is None else designs
 
+    def loop(sc, design):
+        ok = True
+        if design is None:  # a drawn design, checked run by run (the base one eagerly)
+            design, verdicts = _design_verdicts(sc)
+            ok = jnp.all(jnp.stack([v for v, _ in verdicts]))
+        r = simulate(build(sc, checks=False, design=design), config)
+        m = run_metrics(r)
+        m["status"] = jnp.where(ok, m["status"], Status.DESIGN_FAILED).astype(m["status"].dtype)
+        return r, m
+
     def one(index):
         sc, params = perturbed(scenario, plan, index, key)
-        r_nn = simulate(build(sc, checks=False, design=d_nn), config)
-        r_nom = simulate(build(nominal_scenario(sc), checks=False, design=d_nom), config)
+        r_nn, m_nn = loop(sc, d_nn)
+        r_nom, m_nom = loop(nominal_scenario(sc), d_nom)
         out = {
             "params": params,
-            **{f"nn_{k}": v for k, v in run_metrics(r_nn).items()},
-            **{f"nominal_{k}": v for k, v in run_metrics(r_nom).items()},
+            **{f"nn_{k}": v for k, v in m_nn.items()},
+            **{f"nominal_{k}": v for k, v in m_nom.items()},
         }
         if traces:
             out |= {
@@ -838,6 +856,7 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
             "bounded": nb,
             "diverged": int((status == Status.DIVERGED).sum()),
             "solver_failure": int((status == Status.SOLVER_FAILURE).sum()),
+            "design_failed": int((status == Status.DESIGN_FAILED).sum()),
             "bounded_rate": nb / N if N else None,
             "bounded_rate_ci95": list(ci) if ci else None,
             "rms_error": _quantiles(rms),

@@ -529,6 +529,28 @@ def test_a_shared_draw_moves_every_entry_together():
     assert draws(True) == f and len(set(f)) == 4
 
 
+def test_a_drawn_design_is_checked_run_by_run():
+    # until session 22 a drawn design ran unchecked (the checks saw the base values):
+    # a Q that is not positive definite ran as a run of the method. Entry by entry, a
+    # drawn Q also lost its symmetry. Against numpy's eigenvalues of each run's Q.
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(6, 6))
+    Q = B @ B.T / 6 + 0.05 * np.eye(6)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2), Q=Q)
+    res = sweep(sc, [Perturbation("Q", "normal", std=0.05)], 40, 0, progress=False)
+    q = res.runs["params"].reshape(-1, 6, 6)
+    np.testing.assert_array_equal(q, q.transpose(0, 2, 1))
+    assert len(np.unique(q[:, 0, 1])) == 40 and len(np.unique(q[:, 1, 0])) == 40
+    definite = np.linalg.eigvalsh(q).min(axis=1) > 0
+    assert 5 <= (~definite).sum() <= 35  # both kinds of draw are there
+    failed = res.runs["nn_status"] == nj.Status.DESIGN_FAILED
+    np.testing.assert_array_equal(failed, ~definite)
+    assert np.all(res.runs["nominal_status"] == nj.Status.FINISHED)  # it has no Q
+    s = res.summary["nn"]
+    assert s["design_failed"] == (~definite).sum() and s["bounded"] == definite.sum()
+    assert {r["status"] for r in res.summary["nn_diverged_runs"]} == {"design_failed"}
+
+
 def test_vector_bounds_are_compared_entry_by_entry():
     # before session 21 a vector setting's `low <= high` raised numpy's bare "truth value
     # of an array is ambiguous"
