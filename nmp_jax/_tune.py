@@ -948,13 +948,25 @@ class TuneResult:
     mode: Literal["reverse", "forward"] = "reverse"
 
 
+#: how many updates :func:`_optimizer_probe` takes: a schedule that first differs later
+#: (a warm-up longer than this, a decay that starts later) is not told apart
+PROBE_UPDATES = 32
+
+
 def _optimizer_probe(optimizer: optax.GradientTransformation, theta) -> np.ndarray:
-    """The optimizer's first update of ``theta`` for a fixed gradient: what a resumed run
-    compares, since an optax transformation (its learning rate) cannot be inspected."""
-    g = jax.tree_util.tree_map(lambda a: jnp.full_like(a, 0.5), theta)
-    updates, _ = optimizer.update(g, optimizer.init(theta), theta)
-    leaves = jax.tree_util.tree_leaves(updates)
-    return np.concatenate([np.ravel(np.asarray(u, float)) for u in leaves])
+    """The optimizer's first :data:`PROBE_UPDATES` updates of ``theta`` for a fixed
+    sequence of gradients: what a resumed run compares, since an optax transformation
+    (its learning rate, its schedule) cannot be inspected."""
+    state = optimizer.init(theta)
+    out = []
+    for k in range(PROBE_UPDATES):
+        # varying in sign and size, so that momentum and normalisation show too; the
+        # first is 0.5, the whole probe of the files of session 21
+        g = jax.tree_util.tree_map(lambda a, k=k: jnp.full_like(a, 0.5 * np.cos(1.7 * k)), theta)
+        updates, state = optimizer.update(g, state, theta)
+        theta = optax.apply_updates(theta, updates)
+        out += [np.ravel(np.asarray(u, float)) for u in jax.tree_util.tree_leaves(updates)]
+    return np.concatenate(out)
 
 
 def tune(
@@ -1072,8 +1084,9 @@ def tune(
                                 "resume with the same scenario and objective, or start afresh",
                             )
                     # files from before the probe was saved are not checked
-                    if "optimizer_probe" in f.files and not np.allclose(
-                        f["optimizer_probe"], probe, rtol=1e-9, atol=0
+                    saved_probe = f["optimizer_probe"] if "optimizer_probe" in f.files else None
+                    if saved_probe is not None and not np.allclose(
+                        saved_probe, probe[: saved_probe.size], rtol=1e-9, atol=0
                     ):
                         raise ScenarioError(
                             "optimizer",

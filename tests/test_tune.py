@@ -317,6 +317,15 @@ def test_resuming_with_other_parameters_names_the_folder(tmp_path, all_params):
     with pytest.raises(nj.ScenarioError, match="another optimizer") as info:
         tune(obj, steps=2, optimizer=optax.adam(5.0), patience=None, out=tmp_path, progress=False)
     assert info.value.key == "optimizer"
+    # a schedule from the same rate, which differs from the second update on (the probe
+    # of session 21 took the first update only, and let it resume)
+    decaying = optax.adam(lambda count: jnp.where(count < 1, 0.05, 0.02))
+    theta = nj._tune.initial_theta(obj.scenario, obj.tunables)
+    size = sum(np.size(v) for v in theta.values())  # of one update
+    first = [nj._tune._optimizer_probe(o, theta)[:size] for o in (OPT, decaying)]
+    np.testing.assert_array_equal(*first)
+    with pytest.raises(nj.ScenarioError, match="another optimizer"):
+        tune(obj, steps=2, optimizer=decaying, patience=None, out=tmp_path, progress=False)
     res = tune(
         obj, steps=2, optimizer=optax.adam(0.05), patience=None, out=tmp_path, progress=False
     )
