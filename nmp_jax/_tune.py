@@ -37,6 +37,7 @@ from ._scenario import (
     _design_verdicts,
     build,
     check_concrete,
+    design_of,
     raise_failed_checks,
     require_int,
     require_seed,
@@ -603,10 +604,19 @@ class Objective(eqx.Module):
         )
 
     def run_loss(self, scenario: Scenario) -> jax.Array:
-        r = simulate(build(scenario, checks=False, design=self.design), self._config())
-        return weighted_loss(
+        design = self.design
+        ok = True
+        if design is None:  # designed here (a tuned or drawn setting feeds it)
+            design = design_of(scenario, checks=False)
+            # the conditions nj.run refuses; no gradient flows through a verdict
+            ok = jnp.all(jnp.stack([v for v, _ in jax.lax.stop_gradient(design).checks()]))
+        r = simulate(build(scenario, checks=False, design=design), self._config())
+        loss = weighted_loss(
             loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights
         )
+        # a run whose design fails them is not a run of the method: it counts as one that
+        # diverged at once (the sweep's status design_failed)
+        return jnp.where(ok, loss, self.weights.divergence)
 
     def _batch_run(self) -> Callable[[dict[str, jax.Array], jax.Array], jax.Array]:
         """``one(theta, i)``: the loss of run ``i`` of the robust loss's batch."""

@@ -259,6 +259,32 @@ def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
         assert np.all(np.isfinite(np.asarray(v)))
 
 
+def test_a_drawn_design_that_fails_counts_as_diverged_at_once():
+    # until session 22 a run of a tuning batch whose drawn design failed a condition of
+    # the method (here a Q that is not positive definite) counted with its ordinary loss
+    rng = np.random.default_rng(0)
+    B = rng.normal(size=(6, 6))
+    sc = dataclasses.replace(scenario(1.0), Q=B @ B.T / 6 + 0.05 * np.eye(6))
+    sc, tun = resolve_tunables(sc, ["F"])
+    perts = (Perturbation("Q", "normal", std=0.05),)
+    obj = Objective(sc, tuple(tun), perturbations=perts, batch=8, weights=WEIGHTS)
+    theta = initial_theta(sc, tun)
+    plan = nj._sweep.make_plan(sc, perts, 8)
+    qs = [nj._sweep.perturbed(sc, plan, i, jax.random.PRNGKey(0))[0].Q for i in range(8)]
+    definite = np.array([np.linalg.eigvalsh(np.asarray(q)).min() > 0 for q in qs])
+    assert 0 < definite.sum() < 8  # both kinds of draw are there
+    losses = np.asarray(eqx.filter_jit(obj._batch_losses)(theta, jnp.arange(8)))
+    np.testing.assert_array_equal(losses[~definite], WEIGHTS.divergence)
+    for i in np.flatnonzero(definite):  # the others: their own runs' losses
+        r = nj.run(dataclasses.replace(sc, Q=qs[i]))
+        terms = nj._tune.loss_terms(r, sc.sample_period, 1.0)
+        np.testing.assert_allclose(losses[i], nj._tune.weighted_loss(terms, WEIGHTS), rtol=1e-10)
+    loss, g = gradient(obj, theta)
+    np.testing.assert_allclose(float(loss), losses.mean(), rtol=1e-12)
+    fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
+    assert abs(float(g["network.F"]) - fd) <= 1e-5 * abs(fd)  # the issue's bound
+
+
 def test_short_tuning_run_lowers_the_loss(tmp_path, all_params, monkeypatch):
     obj, _, _, _ = all_params
     real, calls = nj._tune._gradient, []
