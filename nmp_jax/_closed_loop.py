@@ -339,9 +339,9 @@ class ClosedLoop(eqx.Module):
         )
 
     def _evaluate(
-        self, t: Array, x: LoopState, held: Held, left: ArrayLike = False
+        self, t: Array, x: LoopState, held: Held, left: ArrayLike = False, end=None
     ) -> tuple[Signals, LinearPart]:
-        yc = self.command(t, left=left)
+        yc = self.command(t, left=left, end=end)
         y = self.plant.output(x.plant)
         y_meas = y + held.y_noise
         if self.network_enabled:
@@ -354,7 +354,7 @@ class ClosedLoop(eqx.Module):
         E = x.reference - jnp.concatenate([xi, z0[:q], x.controller])  # (18)
         if self.compensator is not None:
             E = jnp.concatenate([E, x.compensator])
-        u_plant = self.disturbance.plant_input(t, lp.u, left=left)
+        u_plant = self.disturbance.plant_input(t, lp.u, left=left, end=end)
         s = Signals(
             yc, y, y_meas, lp.y_ref, lp.u_ec, u_nn, lp.u_dc, lp.u, u_plant, lp.z, lp.z_obs, E
         )
@@ -366,12 +366,19 @@ class ClosedLoop(eqx.Module):
         return self._evaluate(t, x, held, left)[0]
 
     def vector_field(
-        self, t: Array, x: LoopState, held: Held, *, left: ArrayLike = False
+        self,
+        t: Array,
+        x: LoopState,
+        held: Held,
+        *,
+        left: ArrayLike = False,
+        end: ArrayLike | None = None,
     ) -> LoopState:
         """Right-hand side of the continuous part, the sampler's values held; ``left``:
-        the inputs' left limits at ``t``, for a stage at a step's end
+        the inputs' left limits at ``t``, for a stage at a step's end, and with ``end``
+        (that step's end) at ``min(t, end)``, for a stage past it
         (:mod:`nmp_jax._command`)."""
-        s, lp = self._evaluate(t, x, held, left)
+        s, lp = self._evaluate(t, x, held, left, end)
         if self.network_enabled:
             M_dot, N_dot = self.network.weight_rates(
                 x.M, x.N, held.eta, x.E_hat, self.P @ self.observer.bbar
@@ -379,7 +386,7 @@ class ClosedLoop(eqx.Module):
         else:
             M_dot, N_dot = jnp.zeros_like(x.M), jnp.zeros_like(x.N)
         return LoopState(
-            plant=self.disturbance.active_plant(t, self.plant, left=left).vector_field(
+            plant=self.disturbance.active_plant(t, self.plant, left=left, end=end).vector_field(
                 x.plant, s.u_plant
             ),
             controller=lp.controller_dot,

@@ -5,7 +5,10 @@ A Runge-Kutta step over ``[t0, t0 + h]`` integrates the inputs on the open inter
 a stage at the step's end (``c = 1``) takes an input's left limit there: a switch that
 falls on a step's end then belongs to the next step, and a fixed step keeps its order
 across it (right-continuous values there would put an error of order ``h`` into every
-step that ends on a switch). Everything else takes the right-continuous value."""
+step that ends on a switch). A stage past the step's end (``c > 1``, Kvaerno4's and
+Kvaerno5's) takes the left limits at the step's end (``end``): a switch there, or between
+the end and the stage, is the next step's too. Everything else takes the
+right-continuous value."""
 
 from __future__ import annotations
 
@@ -35,7 +38,14 @@ def _switch_tol(t: Array) -> Array:
     return SWITCH_ULPS * jnp.finfo(t.dtype).eps * jnp.abs(t)
 
 
-def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
+def _switch_time(t: Array, left: ArrayLike, end: ArrayLike | None) -> Array:
+    # a stage past its step's end sees the switches as at the end (module doc)
+    return t if end is None else jnp.where(left, jnp.minimum(t, end), t)
+
+
+def after(
+    t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False, end: ArrayLike | None = None
+) -> Array:
     """Whether the switch at ``T`` has happened at ``t``: ``t >= T`` (the
     right-continuous value), or with ``left`` true ``t > T`` (the left limit at ``t``,
     for a stage at a step's end). A ``T`` within a few ulps of ``t`` counts as ``t``.
@@ -48,8 +58,11 @@ def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
         The switch time (``inf``: never).
     left
         The left limit (a bool, or bools broadcasting with ``t``).
+    end
+        The end of the step the stage at ``t`` belongs to (``None``: ``t``): with
+        ``left``, the left limit at ``min(t, end)``, for a stage past the step's end.
     """
-    t = _time(t)
+    t = _switch_time(_time(t), left, end)
     tol = _switch_tol(t)
     # a side known at trace time is a constant select, which XLA folds
     return jnp.where(left, t - tol > T, t + tol >= T)
@@ -58,7 +71,8 @@ def after(t: ArrayLike, T: ArrayLike, *, left: ArrayLike = False) -> Array:
 class Command(eqx.Module):
     """``step``: ``A`` for ``t >= 0``; ``square``: ``+A`` while ``(t mod period) <
     period / 2``, else ``-A``; ``sine``: ``A sin(2 pi t / period)``. Right-continuous;
-    ``command(t, left=True)`` is the left limit ``yc(t^-)`` (module doc).
+    ``command(t, left=True)`` is the left limit ``yc(t^-)``, and with ``end`` the one at
+    ``min(t, end)`` for the switches of ``step`` and ``square`` (module doc).
 
     Parameters
     ----------
@@ -78,12 +92,15 @@ class Command(eqx.Module):
         if self.kind not in COMMAND_KINDS:
             raise ValueError(f"command `kind` must be one of {COMMAND_KINDS}, got {self.kind!r}.")
 
-    def __call__(self, t: ArrayLike, *, left: ArrayLike = False) -> Array:
+    def __call__(
+        self, t: ArrayLike, *, left: ArrayLike = False, end: ArrayLike | None = None
+    ) -> Array:
         t = _time(t)
         A = jnp.asarray(self.amplitude, t.dtype)
         if self.kind == "step":
-            return jnp.where(after(t, 0.0, left=left), A, jnp.zeros_like(A))
+            return jnp.where(after(t, 0.0, left=left, end=end), A, jnp.zeros_like(A))
         if self.kind == "square":
+            t = _switch_time(t, left, end)
             # +A on [0, P/2) of each period: the right limit at phase p is +A for p < P/2,
             # the left limit for p in (0, P/2] (a phase of 0 is P from the left); a
             # switch within the tolerance of t counts as at t

@@ -54,17 +54,26 @@ class Disturbance(eqx.Module):
         key = jax.random.fold_in(self.noise_key, k)
         return jnp.asarray(self.noise_std, dtype) * jax.random.normal(key, (), dtype)
 
-    def plant_input(self, t: Array, u: Array, *, left: ArrayLike = False) -> Array:
-        """The input the plant receives: disturbed, then saturated (``left``: the step's
-        left limit at ``t``, :func:`~nmp_jax._command.after`)."""
-        step = jnp.where(after(t, self.input_step_time, left=left), self.input_step, 0.0)
+    def plant_input(
+        self, t: Array, u: Array, *, left: ArrayLike = False, end: ArrayLike | None = None
+    ) -> Array:
+        """The input the plant receives: disturbed, then saturated (``left``, ``end``:
+        the step's left limit, :func:`~nmp_jax._command.after`)."""
+        on = after(t, self.input_step_time, left=left, end=end)
+        step = jnp.where(on, self.input_step, 0.0)
         return jnp.clip(u + self.input_constant + step, -self.saturation, self.saturation)
 
     def active_plant(
-        self, t: Array, plant: AbstractPlant, *, left: ArrayLike = False
+        self,
+        t: Array,
+        plant: AbstractPlant,
+        *,
+        left: ArrayLike = False,
+        end: ArrayLike | None = None,
     ) -> AbstractPlant:
-        """The plant in force at time ``t`` (``left``: just before ``t``)."""
+        """The plant in force at time ``t`` (``left``: just before ``t``; ``end``: as in
+        :func:`~nmp_jax._command.after`)."""
         if self.fault_plant is None:
             return plant
-        on = after(t, self.fault_time, left=left)
+        on = after(t, self.fault_time, left=left, end=end)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(on, b, a), plant, self.fault_plant)

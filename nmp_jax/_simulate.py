@@ -448,7 +448,9 @@ def _flat_path(loop: ClosedLoop, config: SimulationConfig, solver):
         # a stage at the step's end (no tableau has a node in (0.999, 1)); a time
         # resolution coarser than that (float32 at very long horizons) blurs it
         left = t >= t_end - 1e-3 * dt
-        return jax.flatten_util.ravel_pytree(loop.vector_field(t, unravel(x), held, left=left))[0]
+        # a stage past the end (c > 1: Kvaerno4/5) takes the left limits at the end
+        rhs = loop.vector_field(t, unravel(x), held, left=left, end=t_end)
+        return jax.flatten_util.ravel_pytree(rhs)[0]
 
     term = diffrax.ODETerm(vf)
 

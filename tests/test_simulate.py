@@ -637,6 +637,25 @@ def test_fixed_steps_keep_their_order_across_a_switch_on_a_step_end(kind):
     assert e1 / e2 > 10  # fourth order: 16 (measured 16.0-16.2)
 
 
+@pytest.mark.parametrize(
+    "solver,kind,order",
+    [("kvaerno5", "command", 5), ("kvaerno5", "fault", 5), ("kvaerno4", "fault", 4)],
+)
+def test_a_stage_past_the_step_end_takes_the_left_limits_at_the_end(solver, kind, order):
+    # Kvaerno4's and Kvaerno5's last stages lie past the step's end (c = 1.146, 1.230).
+    # Until session 22 they took the new values of a switch there: first order (error
+    # ratios 2.0 per halving of h, for every kind), and at the fault the Newton solve
+    # failed in both (status solver_failure at 0.3 s). At the end's left limits they
+    # keep their order (measured: Kvaerno5 ratios 32-40, Kvaerno4 15.5).
+    ref = _switched([kind], **_ACCURATE)
+    r1 = _switched([kind], solver=solver)
+    assert r1.status_name == "finished"
+    e1 = _max_diff(r1, ref)
+    e2 = _max_diff(_switched([kind], solver=solver, substeps=2), ref)
+    assert e1 < 2e-5  # measured up to 1.0e-5 (Kvaerno4), 4.2e-8 (Kvaerno5)
+    assert e1 / e2 > 0.6 * 2**order
+
+
 def test_every_path_takes_the_left_limits_at_a_step_end():
     kinds = list(SWITCHES)
     ref = _switched(kinds, **_ACCURATE)
