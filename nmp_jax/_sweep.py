@@ -105,6 +105,12 @@ class Perturbation:
     values: tuple | None = None
     shared: bool = False
 
+    def __repr__(self) -> str:
+        # `shared` only where it is set: the repr of before it, which tuning's saved
+        # state compares, so that folders from then resume
+        fields = [f.name for f in dataclasses.fields(self) if f.name != "shared" or self.shared]
+        return f"Perturbation({', '.join(f'{k}={getattr(self, k)!r}' for k in fields)})"
+
     def __post_init__(self):
         if not isinstance(self.path, str):
             raise ScenarioError("perturbation.path", f"must be a string, got {self.path!r}")
@@ -445,9 +451,10 @@ def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
             raise ScenarioError(
                 p.path, "an integer setting takes kind = 'uniform' with low and high"
             )
-        v = jax.random.randint(
-            key, shape, np.asarray(p.low, int), np.asarray(p.high, int) + 1, dtype
-        )
+        # [low - 1, high) + 1: `high + 1` would wrap at the largest seed (2**31 - 1) in
+        # int32; the same draws as on [low, high + 1) (randint reads the span only)
+        lo, hi = (np.asarray(b, np.int64).astype(dtype) for b in (np.subtract(p.low, 1), p.high))
+        v = jax.random.randint(key, shape, lo, hi, dtype) + 1
     elif p.kind == "uniform":
         u = jax.random.uniform(key, shape, dtype)
         if p.relative is not None:
@@ -535,31 +542,22 @@ def _designs(scenario: Scenario, plan: SweepPlan) -> tuple[Design, Design] | Non
     return design_of(scenario, checks=False), design_of(nominal_scenario(scenario), checks=False)
 
 
-def _paired_fn(
-    scenario: Scenario,
-    plan: SweepPlan,
-    key: jax.Array,
-    traces: int | None,
-    designs: tuple[Design, Design] | None,
-):
-    """index -> (NN metrics, nominal metrics, params[, traces]), for one variant."""
+def _paired_fn(scenario: Scenario, plan: SweepPlan, key: jax.Array, traces: int | None):
+    """``(index, loops)`` -> (NN metrics, nominal metrics, params[, traces]), for one
+    variant; ``loops`` holds each loop's design and whether it passes its checks."""
     config = _trace_config(scenario.simulation, scenario.sample_period, traces)
-    d_nn, d_nom = (None, None) if designs is None else designs
 
-    def loop(sc, design):
-        ok = True
-        if design is None:  # a drawn design, checked run by run (the base one eagerly)
-            design, verdicts = _design_verdicts(sc)
-            ok = jnp.all(jnp.stack([v for v, _ in verdicts]))
+    def loop(sc, design, ok):
         r = simulate(build(sc, checks=False, design=design), config)
         m = run_metrics(r)
         m["status"] = jnp.where(ok, m["status"], Status.DESIGN_FAILED).astype(m["status"].dtype)
         return r, m
 
-    def one(index):
+    def one(index, loops):
         sc, params = perturbed(scenario, plan, index, key)
-        r_nn, m_nn = loop(sc, d_nn)
-        r_nom, m_nom = loop(nominal_scenario(sc), d_nom)
+        (d_nn, ok_nn), (d_nom, ok_nom) = loops
+        r_nn, m_nn = loop(sc, d_nn, ok_nn)
+        r_nom, m_nom = loop(nominal_scenario(sc), d_nom, ok_nom)
         out = {
             "params": params,
             **{f"nn_{k}": v for k, v in m_nn.items()},
@@ -579,23 +577,68 @@ def _paired_fn(
 
 @strongly_typed
 @eqx.filter_jit
-def _run_chunk(scenario, plan, key, traces, designs, indices):
-    # one compiled chunk per structure: later sweeps of the same structure reuse it
-    return jax.vmap(_paired_fn(scenario, plan, key, traces, designs))(indices)
+def _drawn_designs(scenario, plan, key, indices):
+    """Each run's designs of both loops, with their checks' verdicts, where a drawn
+    setting feeds the design (the base values are checked eagerly). A program of its
+    own, on one device: with the designs inside the chunks' program, XLA:CPU deadlocked
+    when two CPU devices ran it at once (seen with 1-2 pool threads; pool threads
+    blocked in the designs' loops)."""
+
+    def one(index):
+        sc, _ = perturbed(scenario, plan, index, key)
+        out = []
+        for s in (sc, nominal_scenario(sc)):
+            d, verdicts = _design_verdicts(s)
+            out.append((d, jnp.all(jnp.stack([v for v, _ in verdicts]))))
+        return tuple(out)
+
+    return jax.vmap(one)(indices)
+
+
+@strongly_typed
+@eqx.filter_jit
+def _run_chunk(scenario, plan, key, traces, loops, indices):
+    # one compiled chunk per structure: later sweeps of the same structure reuse it.
+    # `loops`: the variant's designs, or each run's (batched, from _drawn_designs)
+    one = _paired_fn(scenario, plan, key, traces)
+    if loops.batched:
+        return jax.vmap(one)(indices, loops.designs)
+    return jax.vmap(lambda i: one(i, loops.designs))(indices)
+
+
+class _Loops(eqx.Module):
+    designs: tuple
+    batched: bool = eqx.field(static=True)
 
 
 # -- execution --------------------------------------------------------------------------
 
 
+def draws_changed(scenario: Scenario, perturbations: Sequence[Perturbation]) -> bool:
+    """Whether ``perturbations`` draw what session 22 draws otherwise than before: a
+    vector or matrix setting (its entries apart), or a setting that feeds the design
+    (each run's design checked). A folder written before with such draws does not
+    resume; one with scalar draws only does."""
+    plan = make_plan(scenario, perturbations, 1)
+    paths = [path for path, _ in (*plan.draws, *plan.grids)]
+    return any(shape != () for shape in plan.shapes) or any(touches_design(q) for q in paths)
+
+
 def _fingerprint(scenario: Scenario, perturbations, n, seed, chunk_size, traces) -> str:
     spec = {
         "scenario": scenario_to_toml(scenario),
-        "perturbations": [dataclasses.asdict(p) for p in perturbations],
+        # `shared` only where it is set: folders from before it resume
+        "perturbations": [
+            {k: v for k, v in dataclasses.asdict(p).items() if k != "shared" or v}
+            for p in perturbations
+        ],
         "n": n,
         "seed": seed,
         "chunk_size": chunk_size,
         "traces": traces,
     }
+    if draws_changed(scenario, perturbations):
+        spec["draws"] = 2
     return hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -779,8 +822,14 @@ def sweep(
             idx = first_index + np.minimum(idx, R - 1)  # pad the last chunk; dropped below
             idx = idx.astype(jnp.asarray(0).dtype)
             # the computation follows the sharding of its input across the devices
+            if designs is None:
+                # on this process's default device, then sharded as the runs are
+                drawn = jax.device_get(_drawn_designs(sc, plan, base_key, idx))
+                loops = _Loops(_shard_runs(drawn, sharding), batched=True)
+            else:
+                loops = _Loops(tuple((d, jnp.asarray(True)) for d in designs), batched=False)
             idx = jax.make_array_from_callback(idx.shape, sharding, lambda i, idx=idx: idx[i])
-            res = _gather(_run_chunk(sc, plan, base_key, traces, designs, idx))
+            res = _gather(_run_chunk(sc, plan, base_key, traces, loops, idx))
             res = {k: v[: stop - start] for k, v in res.items()}
             res["index"] = first_index + np.arange(start, stop)
             res["variant"] = np.full(stop - start, vi)
@@ -796,6 +845,17 @@ def sweep(
     if out is not None and lead:
         result.save(out)
     return result
+
+
+def _shard_runs(tree: Any, sharding: NamedSharding) -> Any:
+    """The host arrays of ``tree`` (a leading axis of runs) as global arrays sharded
+    over the runs, as the chunk's indices are."""
+
+    def put(a):
+        a = np.asarray(a)
+        return jax.make_array_from_callback(a.shape, sharding, lambda i: a[i])
+
+    return jax.tree_util.tree_map(put, tree)
 
 
 def _gather(tree: dict[str, jax.Array]) -> dict[str, np.ndarray]:

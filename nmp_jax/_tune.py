@@ -46,7 +46,16 @@ from ._scenario import (
 )
 from ._simulate import CHECKPOINTING, Result, Status, simulate
 from ._solvers import IMPLICIT_SOLVERS
-from ._sweep import MAX_RUN_INDEX, Perturbation, _get, _set, draw_varies, make_plan, perturbed
+from ._sweep import (
+    MAX_RUN_INDEX,
+    Perturbation,
+    _get,
+    _set,
+    draw_varies,
+    draws_changed,
+    make_plan,
+    perturbed,
+)
 
 # -- losses -----------------------------------------------------------------------------
 
@@ -891,6 +900,8 @@ def _fingerprint(objective: Objective) -> dict[str, str]:
     if objective.batch:  # without a batch, the draws do not enter the loss
         for name in ("perturbations", "robust", "alpha", "key"):
             out[name] = repr(getattr(objective, name))
+        if draws_changed(objective.scenario, objective.perturbations):
+            out["draws"] = "2"  # drawn otherwise since session 22 (draws_changed)
     return out
 
 
@@ -1283,6 +1294,7 @@ def evaluate_heldout(
         nb = int(ok[name].sum())
         out[name] = {
             "bounded": nb,
+            "design_failed": int((status == Status.DESIGN_FAILED).sum()),
             "bounded_rate": nb / n,
             "bounded_rate_ci95": list(wilson_interval(nb, n)),
             "rms_error_median": float(np.median(rms)) if rms.size else None,

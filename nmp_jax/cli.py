@@ -280,9 +280,11 @@ def cmd_sweep(args) -> int:
     s = result.summary
     for loop in ("nn", "nominal"):
         ci = s[loop]["bounded_rate_ci95"]
+        failed = s[loop]["design_failed"]
         print(
             f"{loop:8s}: bounded {s[loop]['bounded']}/{s['total_runs']} "
             f"(95% CI {ci[0]:.3f}-{ci[1]:.3f}), median RMS {s[loop]['rms_error']['q50']}"
+            + (f"; {failed} runs' drawn design failed its checks" if failed else "")
         )
     print(
         f"{s['total_runs']} paired runs in {wall:.1f} s; wrote {', '.join(str(out / w) for w in written)}"

@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ._fields import one_line, require_instance
-from ._simulate import Result
+from ._simulate import Result, Status
 from ._sweep import SweepPlan, SweepResult
 from ._tune import TuneResult
 
@@ -198,7 +198,7 @@ def sweep_envelope(
     runs
         A :class:`~nmp_jax.SweepResult` (or its ``runs``) of a sweep run with
         ``traces``. Diverged runs are left out of the band from their divergence on
-        (their samples are NaN).
+        (their samples are NaN), and runs whose drawn design failed altogether.
     title
         Figure title.
     """
@@ -209,11 +209,9 @@ def sweep_envelope(
     t = runs["trace_t"][0]
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(t, np.nanmedian(runs["trace_y_ref"], axis=0), "k--", lw=1.5, label="$y_m$ (median)")
-    for key, label, color in (
-        ("trace_y_nominal", "nominal", "C0"),
-        ("trace_y_nn", "with NN", "C1"),
-    ):
-        y = runs[key]
+    for loop, label, color in (("nominal", "nominal", "C0"), ("nn", "with NN", "C1")):
+        failed = runs[f"{loop}_status"] == Status.DESIGN_FAILED  # not runs of the method
+        y = np.where(failed[:, None], np.nan, runs[f"trace_y_{loop}"])
         with np.errstate(all="ignore"):
             lo, med, hi = (np.nanpercentile(y, q, axis=0) for q in (5, 50, 95))
         ax.fill_between(t, lo, hi, color=color, alpha=0.25, lw=0, label=f"{label} 5-95 %")

@@ -154,6 +154,38 @@ def test_sharded_equals_unsharded(tmp_path, reference_sweep):
     np.testing.assert_allclose(np.load(explicit), jax.vmap(one)(speeds, amps), rtol=1e-12)
 
 
+DESIGN_DRAWS = [Perturbation("observer.speed", "uniform", low=2.0, high=4.0)]
+
+SHARDED_DESIGNS = """
+import sys, numpy as np, jax
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 2, jax.devices()
+sys.path.insert(0, sys.argv[2])
+from test_sweep import short_scenario, DESIGN_DRAWS
+from nmp_jax._sweep import sweep
+runs = [sweep(short_scenario(0.5), DESIGN_DRAWS, n=16, key=k, progress=False).runs for k in range(3)]
+np.savez(sys.argv[1], **{f"{k}_{i}": v for i, r in enumerate(runs) for k, v in r.items()})
+"""
+
+
+def test_a_sweep_whose_draws_feed_the_design_runs_on_two_devices(tmp_path):
+    # each run's design inside the chunks' program deadlocked XLA:CPU when two CPU
+    # devices ran it at once: 3 of 3 such processes hung with one pool thread, as the
+    # command line sets it (found in session 22; the designs are now a program of
+    # their own, on one device). The same runs as in one process with one device
+    out = tmp_path / "designs.npz"
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PJRT_NPROC="1")
+    subprocess.run(
+        [sys.executable, "-c", SHARDED_DESIGNS, str(out), str(Path(__file__).parent)],
+        check=True, env=env, timeout=300,
+    )  # fmt: skip
+    with np.load(out) as f:
+        for k in range(3):
+            one = sweep(short_scenario(0.5), DESIGN_DRAWS, n=16, key=k, progress=False).runs
+            sharded = {name: f[f"{name}_{k}"] for name in one}
+            assert_same_runs(sharded, one, rtol=1e-12)
+
+
 MULTI_PROCESS = """
 import sys, numpy as np, jax
 jax.config.update("jax_enable_x64", True)
@@ -549,6 +581,95 @@ def test_a_drawn_design_is_checked_run_by_run():
     s = res.summary["nn"]
     assert s["design_failed"] == (~definite).sum() and s["bounded"] == definite.sum()
     assert {r["status"] for r in res.summary["nn_diverged_runs"]} == {"design_failed"}
+
+
+SEED_DRAWS = """
+import sys, numpy as np, jax
+import nmp_jax as nj
+sc = nj.Scenario()
+p = nj.Perturbation("network.init_seed", low=2**31 - 3, high=2**31 - 1)
+plan = nj._sweep.make_plan(sc, [p], 64)
+key = jax.random.PRNGKey(0)
+one = lambda i: nj._sweep.perturbed(sc, plan, i, key)[0].network.init_seed
+print(jax.config.jax_enable_x64, *np.asarray(jax.vmap(one)(np.arange(64))).tolist())
+"""
+
+
+def test_a_seed_draw_reaches_the_largest_seed_in_both_precisions():
+    # a first version of session 22 drew in [low, high + 1) with an int64 high + 1,
+    # which wrapped to -2**31 in int32 (float32 mode), and every run drew `low`
+    draws = {}
+    for x64 in (False, True):
+        env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+        env |= {"JAX_ENABLE_X64": "1"} if x64 else {}
+        out = subprocess.run(
+            [sys.executable, "-c", SEED_DRAWS], env=env, capture_output=True, text=True,
+            check=True, timeout=300,
+        ).stdout.split()  # fmt: skip
+        assert out[0] == str(x64)
+        draws[x64] = [int(v) for v in out[1:]]
+        assert set(draws[x64]) == {2**31 - 3, 2**31 - 2, 2**31 - 1}
+    assert draws[False] == draws[True]
+    # the draws of randint on [low, high + 1), which float64 mode can form (as before)
+    key = jax.random.PRNGKey(0)
+    direct = [
+        int(jax.random.randint(jax.random.fold_in(jax.random.fold_in(key, i), 0), (),
+                               2**31 - 3, 2**31, np.int32))
+        for i in range(64)
+    ]  # fmt: skip
+    assert draws[True] == direct
+
+
+def test_folders_of_scalar_draws_from_before_shared_still_resume():
+    # a first version of session 22 put `shared=False` into the fingerprints, so no
+    # folder written before resumed (found by a review). Against what 632224c wrote
+    # for this sweep (its sweep.json's fingerprint) and its Perturbation repr, which a
+    # tuning run's state.npz holds
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+    amp = Perturbation("command.amplitude", low=0.5, high=2.0)
+    perts = [Perturbation("plant.*", relative=0.2), amp]
+    fp = nj._sweep._fingerprint(sc, perts, 4, (jax.random.PRNGKey(0), 0), 4, None)
+    assert fp == "bbeae1d0370e98b1e97fa2376ad560f15551c790e5d92e653f2096f060cd562b"
+    assert repr(amp) == (
+        "Perturbation(path='command.amplitude', kind='uniform', low=0.5, high=2.0, "
+        "relative=None, mean=None, std=None, values=None)"
+    )
+    assert "shared=True" in repr(dataclasses.replace(amp, shared=True))
+    # draws that session 22 makes otherwise do not resume a folder from before
+    assert not nj._sweep.draws_changed(sc, perts)
+    x0 = dataclasses.replace(sc, plant_x0=np.zeros(3))
+    assert nj._sweep.draws_changed(x0, [Perturbation("plant_x0", low=-1.0, high=1.0)])
+    assert nj._sweep.draws_changed(sc, [Perturbation("observer.speed", low=2.0, high=4.0)])
+
+
+def test_a_drawn_design_model_fails_both_loops_and_leaves_the_envelope():
+    # the design model feeds both loops' design (the nominal loop's too: its `Abar` of
+    # (4) must be Hurwitz). Against numpy's eigenvalues of each run's Abar. Such runs
+    # are left out of the envelope (found by a review: they shaped its band)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.5))
+    res = sweep(sc, [Perturbation("model.a", "normal", std=3.0)], 16, 0, traces=5, progress=False)
+    a = res.runs["params"].reshape(-1, *np.shape(sc.model.a))
+    hurwitz = np.array([
+        np.all(np.linalg.eigvals(np.asarray(
+            nj.reference_model(dataclasses.replace(sc.model, a=ai), sc.controller).Abar
+        )).real < 0)
+        for ai in a
+    ])  # fmt: skip
+    assert 3 <= (~hurwitz).sum() <= 13
+    for loop in ("nn", "nominal"):
+        failed = res.runs[f"{loop}_status"] == nj.Status.DESIGN_FAILED
+        np.testing.assert_array_equal(failed, ~hurwitz, err_msg=loop)
+        assert res.summary[loop]["design_failed"] == (~hurwitz).sum()
+    from nmp_jax import plots
+
+    fig = plots.sweep_envelope(res)
+    nominal_median = fig.axes[0].get_lines()[1].get_ydata()
+    np.testing.assert_allclose(
+        nominal_median, np.nanmedian(res.runs["trace_y_nominal"][hurwitz], axis=0), rtol=1e-12
+    )
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
 
 
 def test_vector_bounds_are_compared_entry_by_entry():
