@@ -361,6 +361,14 @@ def _design_verdicts(scenario: Scenario) -> tuple[Design, list[tuple[Array, str]
     return _design_program(sc.model, sc.controller, sc.observer, sc.Q, sc.compensator)
 
 
+def design_passing(scenario: Scenario) -> tuple[Design, Array]:
+    """``design_of(scenario, checks=False)`` and whether it passes every one of its
+    checks: traced, for a design drawn or tuned inside a batch (a sweep's
+    ``design_failed``, a tuning loss's)."""
+    d, verdicts = _design_verdicts(scenario)
+    return d, jnp.all(jnp.stack([ok for ok, _ in verdicts]))
+
+
 def _disturbance(scenario: Scenario) -> Disturbance:
     d, f = scenario.disturbance, scenario.fault
     fault_plant = None

@@ -37,6 +37,7 @@ from ._scenario import (
     build,
     check_concrete,
     design_of,
+    design_passing,
     out_of_bounds,
     raise_failed_checks,
     read_text,
@@ -105,11 +106,17 @@ class Perturbation:
     values: tuple | None = None
     shared: bool = False
 
-    def __repr__(self) -> str:
-        # `shared` only where it is set: the repr of before it, which tuning's saved
-        # state compares, so that folders from then resume
-        fields = [f.name for f in dataclasses.fields(self) if f.name != "shared" or self.shared]
-        return f"Perturbation({', '.join(f'{k}={getattr(self, k)!r}' for k in fields)})"
+    def settings(self) -> dict[str, Any]:
+        """The fields by name, ``shared`` only where it is set: as before it existed, so
+        that the fingerprints of sweep and tuning folders written then still match."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "shared" or self.shared
+        }
+
+    def __repr__(self) -> str:  # tuning's saved state compares it (`settings`)
+        return f"Perturbation({', '.join(f'{k}={v!r}' for k, v in self.settings().items())})"
 
     def __post_init__(self):
         if not isinstance(self.path, str):
@@ -586,11 +593,7 @@ def _drawn_designs(scenario, plan, key, indices):
 
     def one(index):
         sc, _ = perturbed(scenario, plan, index, key)
-        out = []
-        for s in (sc, nominal_scenario(sc)):
-            d, verdicts = _design_verdicts(s)
-            out.append((d, jnp.all(jnp.stack([v for v, _ in verdicts]))))
-        return tuple(out)
+        return design_passing(sc), design_passing(nominal_scenario(sc))
 
     return jax.vmap(one)(indices)
 
@@ -627,11 +630,7 @@ def draws_changed(scenario: Scenario, perturbations: Sequence[Perturbation]) -> 
 def _fingerprint(scenario: Scenario, perturbations, n, seed, chunk_size, traces) -> str:
     spec = {
         "scenario": scenario_to_toml(scenario),
-        # `shared` only where it is set: folders from before it resume
-        "perturbations": [
-            {k: v for k, v in dataclasses.asdict(p).items() if k != "shared" or v}
-            for p in perturbations
-        ],
+        "perturbations": [p.settings() for p in perturbations],
         "n": n,
         "seed": seed,
         "chunk_size": chunk_size,

@@ -37,7 +37,7 @@ from ._scenario import (
     _design_verdicts,
     build,
     check_concrete,
-    design_of,
+    design_passing,
     raise_failed_checks,
     require_int,
     require_seed,
@@ -615,10 +615,9 @@ class Objective(eqx.Module):
     def run_loss(self, scenario: Scenario) -> jax.Array:
         design = self.design
         ok = True
-        if design is None:  # designed here (a tuned or drawn setting feeds it)
-            design = design_of(scenario, checks=False)
-            # the conditions nj.run refuses; no gradient flows through a verdict
-            ok = jnp.all(jnp.stack([v for v, _ in jax.lax.stop_gradient(design).checks()]))
+        if design is None:  # designed here (a tuned or drawn setting feeds it), with
+            # the conditions nj.run refuses (booleans: no gradient flows through them)
+            design, ok = design_passing(scenario)
         r = simulate(build(scenario, checks=False, design=design), self._config())
         loss = weighted_loss(
             loss_terms(r, scenario.sample_period, scenario.simulation.t1), self.weights
