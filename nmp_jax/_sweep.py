@@ -953,7 +953,8 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
              "t_diverged": finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
             for i in dead[:20]
         ]  # fmt: skip
-    return out
+    # what summary.json holds, in memory too (a non-finite number is None)
+    return finite_or_none(out)
 
 
 def load_sweep_file(path: str | Path) -> tuple[list[Perturbation], dict[str, Any]]:

@@ -316,6 +316,8 @@ def test_a_sweep_cut_short_resumes_from_its_finished_chunks(tmp_path, monkeypatc
     with np.load(tmp_path / "runs.npz") as f:
         assert_same_runs(dict(f), whole.runs)
     assert json.dumps(resumed.summary) == json.dumps(whole.summary)
+    # the in-memory summary is what summary.json holds
+    assert_same_summary(json.loads((tmp_path / "summary.json").read_text()), resumed.summary)
 
 
 @pytest.mark.slow
