@@ -880,8 +880,16 @@ def _check_theta(objective: Objective, theta: Any) -> None:
             raise ValueError(f"`theta[{t.path!r}]` must have shape {want}, got {shape!r}")
         if not jnp.issubdtype(jnp.result_type(v), jnp.floating):
             raise ValueError(f"`theta[{t.path!r}]` must hold floats, got {jnp.result_type(v)}")
-        if not isinstance(v, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(v))):
+        if isinstance(v, jax.core.Tracer):
+            continue
+        if not np.all(np.isfinite(np.asarray(v))):
             raise ValueError(f"`theta[{t.path!r}]` must be finite, got {v}")
+        if not np.all(np.isfinite(np.asarray(t.from_theta(jnp.asarray(v))))):
+            # exp(710) is inf: the setting itself would not be finite
+            raise ValueError(
+                f"`theta[{t.path!r}]` = {one_line(np.asarray(v).tolist(), 60)} makes {t.path} "
+                "non-finite (its exp overflows)"
+            )
 
 
 def _fingerprint(objective: Objective) -> dict[str, str]:
@@ -924,17 +932,30 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
 
 def _tune_step(objective, optimizer, theta, opt_state, mode):
     # the gradient is :func:`gradient`'s own compiled program (one compile serves both),
-    # the update a small program of its own
+    # the update a program of its own
     loss, g = _gradient(objective, theta, mode)
-    return (*_update(optimizer, theta, opt_state, g), loss)
+    return (*_update(optimizer, objective, theta, opt_state, g, loss), loss)
+
+
+def _optimizer_update(optimizer, g, state, theta, value, value_fn, **fn_kwargs):
+    """``optimizer.update`` given the loss (``value``), its gradient (``grad``) and the
+    loss as a function of ``theta`` (``value_fn``), as optax's line searches (L-BFGS)
+    and ``reduce_on_plateau`` take them; a transformation that takes none ignores
+    them (``optax.with_extra_args_support``)."""
+    opt = optax.with_extra_args_support(optimizer)
+    return opt.update(g, state, theta, value=value, grad=g, value_fn=value_fn, **fn_kwargs)
 
 
 @eqx.filter_jit
-def _update(optimizer, theta, opt_state, g):
-    # a diverged run has a finite loss by construction; guard the update anyway
+def _update(optimizer, objective, theta, opt_state, g, loss):
+    # a diverged run has a finite loss by construction; guard the update anyway, and
+    # report the norm before the guard (a NaN shows in the history). A line search
+    # evaluates `objective` (and differentiates it, by JAX's reverse mode) inside
+    # this program; other optimisers never call it
+    norm = optax.tree.norm(g)
     g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
-    updates, opt_state = optimizer.update(g, opt_state, theta)
-    return optax.apply_updates(theta, updates), opt_state, optax.tree.norm(g)
+    updates, opt_state = _optimizer_update(optimizer, g, opt_state, theta, loss, objective)
+    return optax.apply_updates(theta, updates), opt_state, norm
 
 
 @dataclasses.dataclass
@@ -978,12 +999,23 @@ def _optimizer_probe(optimizer: optax.GradientTransformation, theta) -> np.ndarr
     sequence of gradients: what a resumed run compares, since an optax transformation
     (its learning rate, its schedule) cannot be inspected."""
     state = optimizer.init(theta)
+
+    # the loss whose gradient is g everywhere (for a line search: the extra arguments)
+    def linear(p, slope):
+        leaves = jax.tree_util.tree_leaves
+        return sum(jnp.vdot(a, b) for a, b in zip(leaves(slope), leaves(p), strict=True))
+
+    update = jax.jit(
+        lambda g, state, theta: _optimizer_update(
+            optimizer, g, state, theta, linear(theta, g), linear, slope=g
+        )
+    )
     out = []
     for k in range(PROBE_UPDATES):
         # varying in sign and size, so that momentum and normalisation show too; the
         # first is 0.5, the whole probe of the files of session 21
         g = jax.tree_util.tree_map(lambda a, k=k: jnp.full_like(a, 0.5 * np.cos(1.7 * k)), theta)
-        updates, state = optimizer.update(g, state, theta)
+        updates, state = update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
         out += [np.ravel(np.asarray(u, float)) for u in jax.tree_util.tree_leaves(updates)]
     return np.concatenate(out)
@@ -1164,13 +1196,15 @@ def tune(
         history["params"].append(parameter_values(objective.tunables, theta))
         history["grad_norm"].append(float(gnorm))
         history["wall_s"].append(round(time.perf_counter() - t0, 3))
-        if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree_util.tree_leaves(new_theta)):
+        # theta, and the settings it maps to (exp(710) is inf), finite
+        new_values = parameter_values(objective.tunables, new_theta)
+        if not all(np.all(np.isfinite(v)) for v in (*new_theta.values(), *new_values.values())):
             if bar is not None:
                 bar.close()
             raise ScenarioError(
                 "optimizer",
-                f"step {i} made theta non-finite ({parameter_values(objective.tunables, new_theta)}): "
-                "a NaN or infinite learning rate?",
+                f"step {i} made the tuned settings non-finite ({new_values}): "
+                "a NaN, infinite or too large learning rate?",
             )
         theta, opt_state = new_theta, new_opt_state
         if out is not None:

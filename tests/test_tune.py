@@ -424,6 +424,23 @@ def test_tune_names_the_optimizer_when_theta_turns_non_finite(tmp_path):
         tune(objective, steps=3, optimizer=optax.adam(float("nan")), out=tmp_path, progress=False)
     assert info.value.key == "optimizer" and "step 0" in str(info.value)
     assert not (tmp_path / "state.npz").exists()  # no step was taken, none is saved
+    # a finite theta whose exp overflows (found by a review in session 23: the run went
+    # on with F = inf, a zero gradient and a tuned scenario that `run` refuses): an
+    # optimiser that steps theta by +800, so log F = log 10 + 800 > log(max float64)
+    jump = optax.GradientTransformation(
+        lambda p: optax.EmptyState(),
+        lambda u, s, p=None: (jax.tree_util.tree_map(lambda a: jnp.full_like(a, 800.0), u), s),
+    )
+    assert np.log(10.0) + 800.0 > np.log(np.finfo(np.float64).max)
+    with pytest.raises(nj.ScenarioError) as info:
+        tune(objective, steps=3, optimizer=jump, out=tmp_path / "jump", progress=False)
+    assert info.value.key == "optimizer" and "'network.F': inf" in str(info.value)
+    # and gradient / value refuse such a theta by name (reverse mode gave NaN there,
+    # forward mode 0)
+    for f in (gradient, value):
+        with pytest.raises(ValueError, match=r"`theta\['network.F'\]` = 710.0 makes network.F"):
+            f(objective, {"network.F": jnp.asarray(710.0)})
+    assert np.isfinite(float(value(objective, {"network.F": jnp.asarray(700.0)})))
 
 
 @pytest.mark.slow
@@ -622,6 +639,34 @@ def test_bad_theta_and_optimizer_are_named(all_params):
         gradient(obj, {})
     with pytest.raises(ValueError, match="`optimizer`"):
         tune(obj, steps=1, optimizer="adam", progress=False)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        optax.lbfgs,  # a line search: takes value, grad and value_fn
+        lambda: optax.chain(optax.sgd(2.0), optax.contrib.reduce_on_plateau(patience=1)),
+    ],
+    ids=["lbfgs", "reduce_on_plateau"],
+)
+def test_optimizers_that_take_the_loss_take_the_steps_of_optax_own_loop(make):
+    # optax transformations whose update takes the loss (found by a review in session
+    # 23: a TypeError inside the compiled update); against optax's documented loop,
+    # with JAX's own reverse-mode value and gradient of the objective
+    sc, tun = resolve_tunables(nj.Scenario(simulation=nj.SimulationConfig(t1=0.5)), ["F", "G"])
+    obj = Objective(sc, tuple(tun))
+    res = tune(obj, steps=3, optimizer=make(), patience=None, progress=False)
+    opt, theta = make(), initial_theta(sc, tun)
+    state, losses = opt.init(theta), []
+    value_and_grad = jax.jit(jax.value_and_grad(obj))
+    for _ in range(3):
+        v, g = value_and_grad(theta)
+        updates, state = opt.update(g, state, theta, value=v, grad=g, value_fn=obj)
+        theta, losses = optax.apply_updates(theta, updates), losses + [float(v)]
+    np.testing.assert_allclose(res.history["loss"], losses, rtol=1e-10)
+    assert losses[-1] < losses[0]
+    for k in theta:
+        np.testing.assert_allclose(res.theta[k], theta[k], rtol=1e-8, err_msg=k)
 
 
 def test_resuming_another_objective_names_what_differs(tmp_path, all_params):
