@@ -135,6 +135,20 @@ class Perturbation:
             raise ScenarioError(f"{key}.std", f"must be >= 0, got {self.std}")
         if self.kind not in KINDS:
             raise ScenarioError(key, f"kind must be one of {KINDS}, got {self.kind!r}")
+        # a field the kind does not read would be dropped without a word (found by a
+        # review in session 23: `normal` with low/high ran untruncated)
+        for name in ("low", "high", "relative", "mean", "std", "values"):
+            if getattr(self, name) is not None and name not in _USES[self.kind]:
+                raise ScenarioError(
+                    f"{key}.{name}",
+                    f"does not apply to kind = {self.kind!r}, which takes "
+                    f"{', '.join(_USES[self.kind])}",
+                )
+        either = {"uniform": ("low", "high"), "normal": ("std",)}.get(self.kind, ())
+        if self.relative is not None and any(getattr(self, n) is not None for n in either):
+            raise ScenarioError(
+                f"{key}.relative", f"give {' and '.join(either)}, or relative, not both"
+            )
         if self.kind == "uniform":
             if self.relative is None and (self.low is None or self.high is None):
                 raise ScenarioError(key, "uniform needs low and high, or relative")
@@ -170,6 +184,15 @@ class Perturbation:
                 _check_structural(f"{key}.values", self.path, v)
         if self.kind != "structural" and self.path in STRUCTURAL:
             raise ScenarioError(key, f"{self.path} is structural: use kind = 'structural'")
+
+
+#: the fields each kind reads
+_USES = {
+    "uniform": ("low", "high", "relative"),
+    "normal": ("mean", "std", "relative"),
+    "grid": ("values",),
+    "structural": ("values",),
+}
 
 
 def _holds(test, *args) -> bool:
@@ -222,7 +245,8 @@ def _numeric_paths(scenario: Scenario, path: str) -> list[str]:
             if not f.metadata.get("static", False)
             and eqx.is_array(getattr(obj, f.name))
             and jnp.ndim(getattr(obj, f.name)) == 0
-            and f"{base}.{f.name}" != NOISE_SEED
+            # integer settings (seeds) by name only: a relative draw of one is none
+            and not jnp.issubdtype(getattr(obj, f.name).dtype, jnp.integer)
         ]
     if path == NOISE_SEED:
         raise ScenarioError(
@@ -378,7 +402,13 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     for path, p in draws:
         nominal = _get(scenario, path)
         _check_draw_shapes(f"perturbation {p.path!r}", path, p, np.shape(nominal))
-        if jnp.issubdtype(jnp.result_type(nominal), jnp.integer) and p.kind == "uniform":
+        if jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
+            if p.kind != "uniform" or p.relative is not None:
+                raise ScenarioError(
+                    f"perturbation {p.path!r}",
+                    f"{path} is an integer setting: it takes kind = 'uniform' with low and "
+                    "high, or a grid of whole numbers",
+                )
             for name in ("low", "high"):
                 v = getattr(p, name)
                 if v is not None and not float(np.max(np.abs(v - np.round(v)))) == 0:
@@ -389,6 +419,13 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
         if path in BOUNDS:  # all scalars
             _check_reach(f"perturbation {p.path!r}", path, _reach(p, _get(scenario, path)))
     for path, grid in grids:
+        if jnp.issubdtype(jnp.result_type(_get(scenario, path)), jnp.integer):
+            bad = [v for v in grid if v != round(v)]
+            if bad:  # it ran the truncated seed and recorded this value
+                raise ScenarioError(
+                    f"perturbation {path!r}.values",
+                    f"{path} is an integer setting: give whole numbers, got {bad[0]}",
+                )
         _check_reach(f"perturbation {path!r}.values", path, grid)
     for p in structural:
         _check_reach(f"perturbation {p.path!r}.values", p.path, p.values)
@@ -892,8 +929,10 @@ def _quantiles(x: np.ndarray) -> dict[str, float | None]:
 
 def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -> dict[str, Any]:
     """The sweep's summary (``summary.json``): bounded rates with 95 % Wilson intervals,
-    RMS-error quantiles, the paired improvement, the worst cases and the diverged runs.
-    Every statistic is taken over finite values only; an empty set gives ``null``."""
+    RMS-error quantiles, the paired improvement, the worst cases and the diverged runs
+    (each by its draw index ``"run"``, as in ``runs["index"]``, and its ``"variant"``
+    where there are several). Every statistic is taken over finite values only; an
+    empty set gives ``null``."""
     names = plan.param_names
     out: dict[str, Any] = {"total_runs": int(runs["index"].shape[0]), "parameters": list(names)}
     if len(plan.variants) > 1:
@@ -942,14 +981,14 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
     rms_nn = np.where(runs["nn_status"] == Status.FINISHED, runs["nn_rms_error"], -np.inf)
     order = np.argsort(-rms_nn)[:worst]
     out["worst_bounded_nn"] = [
-        {"run": int(i), "rms_error": float(rms_nn[i]), **params_of(i)}
+        {"run": int(runs["index"][i]), "rms_error": float(rms_nn[i]), **params_of(i)}
         for i in order
         if np.isfinite(rms_nn[i])
     ]
     for loop in ("nn", "nominal"):
         dead = np.flatnonzero(runs[f"{loop}_status"] != Status.FINISHED)
         out[f"{loop}_diverged_runs"] = [
-            {"run": int(i), "status": Status(int(runs[f"{loop}_status"][i])).label,
+            {"run": int(runs["index"][i]), "status": Status(int(runs[f"{loop}_status"][i])).label,
              "t_diverged": finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
             for i in dead[:20]
         ]  # fmt: skip

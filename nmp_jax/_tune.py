@@ -1269,7 +1269,7 @@ def evaluate_heldout(
     *,
     key: int = 0,
     first_index: int,
-    training_indices: Sequence[int] = (),
+    training_indices: Sequence[int],
     chunk_size: int = 256,
 ) -> dict[str, Any]:
     """Compare the tuned and the default scenario on held-out draws.
@@ -1292,7 +1292,10 @@ def evaluate_heldout(
     first_index
         Index of the first held-out draw in the seed's sequence.
     training_indices
-        The draws the tuning trained on; an overlap is a ``ValueError``.
+        The draws the tuning trained on (``range(objective.batch)``; ``()`` for an
+        objective of one scenario); an overlap is a ``ValueError``. Required, so that
+        the held-out draws are checked against them (before session 23 it defaulted
+        to ``()``, which checked nothing).
     chunk_size
         Runs per ``vmap`` chunk.
     """

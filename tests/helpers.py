@@ -690,4 +690,13 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
         dataclasses.replace(_SC, plant_x0=np.zeros(3)),
         [nj.Perturbation("plant_x0", low=np.zeros(2), high=np.ones(2))], 2),
      nj.ScenarioError, "perturbation 'plant_x0'.low"),
+    # session 23 (a review): a theta whose setting overflows (reverse mode gave NaN);
+    # a field the draw's kind does not read; a fractional grid of a seed
+    ("theta-overflows", lambda: nj.gradient(_objective(), {"network.F": 710.0}), ValueError,
+     "theta['network.F']"),
+    ("normal-with-bounds", lambda: nj.Perturbation("network.F", "normal", std=1.0, high=2.0),
+     nj.ScenarioError, "perturbation 'network.F'.high"),
+    ("seed-grid-fraction", lambda: nj.sweep(
+        _SC, [nj.Perturbation("network.init_seed", "grid", values=[1.5])], 2),
+     nj.ScenarioError, "perturbation 'network.init_seed'.values"),
 ]  # fmt: skip

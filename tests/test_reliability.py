@@ -169,6 +169,14 @@ CLI_BAD_SWEEPS = [
     # session 22: one draw for all of a vector setting's entries
     ("shared-text", "[[perturbation]]\npath = 'plant.z1_z1'\nrelative = 0.1\nshared = 'yes'\n", ".shared: must be true or false"),
     ("shared-grid", "[[perturbation]]\npath = 'plant.z1_z1'\nkind = 'grid'\nvalues = [1.0]\nshared = true\n", ".shared: applies to random draws"),
+    # found by a review in session 23: fields the kind does not read were dropped (a
+    # normal draw with low/high ran untruncated), and a grid of a seed at 0.5 ran seed 0
+    ("bounds-and-relative", "[[perturbation]]\npath = 'network.F'\nlow = 1.0\nhigh = 2.0\nrelative = 0.1\n", "'network.F'.relative: give low and high, or relative, not both"),
+    ("std-and-relative", "[[perturbation]]\npath = 'network.F'\nkind = 'normal'\nstd = 1.0\nrelative = 0.1\n", "'network.F'.relative: give std, or relative, not both"),
+    ("normal-with-low", "[[perturbation]]\npath = 'network.F'\nkind = 'normal'\nstd = 1.0\nlow = 1.0\n", "'network.F'.low: does not apply to kind = 'normal'"),
+    ("grid-with-relative", "[[perturbation]]\npath = 'network.F'\nkind = 'grid'\nvalues = [1.0]\nrelative = 0.1\n", "'network.F'.relative: does not apply to kind = 'grid'"),
+    ("seed-grid-fraction", "[[perturbation]]\npath = 'network.init_seed'\nkind = 'grid'\nvalues = [0.5, 1]\n", "'network.init_seed'.values: network.init_seed is an integer setting: give whole numbers, got 0.5"),
+    ("seed-relative", "[[perturbation]]\npath = 'network.init_seed'\nrelative = 0.1\n", "network.init_seed is an integer setting: it takes kind = 'uniform'"),
 ]  # fmt: skip
 
 

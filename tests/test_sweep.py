@@ -287,6 +287,24 @@ def test_summary_of_all_diverged_has_no_nan():
     assert s["nn"]["bounded"] == 0 and s["nn"]["rms_error"]["q50"] is None
 
 
+def test_summary_names_runs_by_their_draw_index():
+    # a sweep from first_index = 100 (a second host's share of the draws): the runs
+    # listed are draws 100-102, not rows 0-2 (found by a review in session 23)
+    from nmp_jax._sweep import SweepPlan
+
+    z = np.zeros(3)
+    runs = dict(
+        index=np.arange(100, 103), variant=np.zeros(3, int), params=np.zeros((3, 0)),
+        nn_status=np.array([0, 1, 0]), nominal_status=np.zeros(3, int),
+        nn_rms_error=np.array([0.1, 0.2, 0.3]), nominal_rms_error=z + 0.5, nn_max_u=z,
+        nominal_max_u=z, nn_t_diverged=np.array([np.inf, 1.0, np.inf]),
+        nominal_t_diverged=z + np.inf,
+    )  # fmt: skip
+    s = summarize(runs, SweepPlan((), (), ((),), 3))
+    assert [w["run"] for w in s["worst_bounded_nn"]] == [102, 100]  # the largest RMS first
+    assert [d["run"] for d in s["nn_diverged_runs"]] == [101]
+
+
 def test_wilson_interval_matches_closed_form():
     lo, hi = wilson_interval(30, 100)
     # closed form (Wilson 1927), z = 1.959964

@@ -387,6 +387,8 @@ def test_robust_batch_and_heldout_are_disjoint():
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0, float))
     with pytest.raises(ValueError, match="overlap"):
         evaluate_heldout(sc, tuned, perts, 4, first_index=2, training_indices=range(4))
+    with pytest.raises(TypeError, match="training_indices"):  # it checked nothing unnamed
+        evaluate_heldout(sc, tuned, perts, 4, first_index=0)
     ev = evaluate_heldout(sc, tuned, perts, 4, first_index=4, training_indices=range(4))
     train_amps = np.array([float(d[1][0]) for d in draws])
     held = nj.sweep(sc, perts, 4, 0, first_index=4, progress=False).runs["params"][:, 0]
@@ -400,7 +402,7 @@ def test_heldout_pairs_runs_whose_draws_are_around_a_tuned_setting():
     sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.5))
     tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0, float))
     perts = [Perturbation("network.F", relative=0.1)]
-    ev = evaluate_heldout(sc, tuned, perts, 2, first_index=10)
+    ev = evaluate_heldout(sc, tuned, perts, 2, first_index=10, training_indices=range(4))
     drawn = {
         name: nj.sweep(s, perts, 2, 0, first_index=10, progress=False).runs["params"][:, 0]
         for name, s in (("default", sc), ("tuned", tuned))
