@@ -272,11 +272,14 @@ def cmd_sweep(args) -> int:
     plots.sweep_histogram(runs).savefig(out / "histogram.png", dpi=120)
     written = ["summary.json", "runs.npz", "envelope.png", "histogram.png"]
     if len(result.plan.grids) == 2:
-        plots.sweep_map(runs, result.plan.grids).savefig(out / "map_bounded.png", dpi=120)
-        plots.sweep_map(runs, result.plan.grids, quantity="median_rms").savefig(
-            out / "map_rms.png", dpi=120
-        )
-        written += ["map_bounded.png", "map_rms.png"]
+        # one pair of maps per structural variant (map_bounded_1.png, ...)
+        several = len(result.plan.variants) > 1
+        for j in range(len(result.plan.variants)) if several else (None,):
+            suffix = "" if j is None else f"_{j}"
+            for quantity, name in (("bounded_rate", "map_bounded"), ("median_rms", "map_rms")):
+                fig = plots.sweep_map(result, quantity=quantity, variant=j)
+                fig.savefig(out / f"{name}{suffix}.png", dpi=120)
+                written.append(f"{name}{suffix}.png")
     s = result.summary
     for loop in ("nn", "nominal"):
         ci = s[loop]["bounded_rate_ci95"]

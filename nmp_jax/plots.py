@@ -263,8 +263,13 @@ def sweep_map(
     grid: Sequence | SweepPlan | None = None,
     *,
     quantity: str = "bounded_rate",
+    variant: int | None = None,
 ):
     """Heatmaps over a 2-D grid: where each loop holds (bounded rate or median RMS).
+
+    Each run is placed by its own grid values (the last two columns of
+    ``runs["params"]``, where the sweep puts its grids), so the map holds for any
+    ``first_index`` and for sweeps with structural variants.
 
     Parameters
     ----------
@@ -275,44 +280,74 @@ def sweep_map(
         the grids of ``runs``, when it is a ``SweepResult``).
     quantity
         ``"bounded_rate"`` or ``"median_rms"``.
+    variant
+        The structural variant mapped (``runs["variant"]``); ``None``: every run, which
+        a sweep with several variants refuses (their maps would be pooled).
     """
-    if grid is None and isinstance(runs, SweepResult):
-        grid = runs.plan.grids
+    plan = runs.plan if isinstance(runs, SweepResult) else None
+    if grid is None and plan is not None:
+        grid = plan.grids
     grid = grid.grids if isinstance(grid, SweepPlan) else grid
     if grid is None:
         raise TypeError("`grid` is needed when `runs` is not a SweepResult: give plan.grids")
     if quantity not in MAP_QUANTITIES:
         raise ValueError(f"`quantity` must be one of {MAP_QUANTITIES}, got {quantity!r}")
     runs = _sweep_runs(runs)
-    plt = _plt()
     if len(grid) != 2:
         raise ValueError(f"a map needs a 2-D grid, this sweep has {len(grid)} grid axes")
     (pa, va), (pb, vb) = grid
+    params = np.asarray(runs["params"])
+    if params.ndim != 2 or params.shape[1] < 2:
+        raise ValueError(f"`runs['params']` holds no 2-D grid (shape {params.shape})")
+    # draws first, then the grids (SweepPlan.param_names)
+    ia, ib = _grid_position(params[:, -2], va, pa), _grid_position(params[:, -1], vb, pb)
+    kinds = np.unique(runs["variant"]) if "variant" in runs else np.zeros(1, int)
+    if variant is None and kinds.size > 1:
+        raise ValueError(
+            f"`variant`: this sweep has {kinds.size} structural variants; map one at a time"
+        )
+    chosen = np.ones(params.shape[0], bool)
+    if variant is not None:
+        if variant not in kinds:
+            raise ValueError(f"`variant` must be one of {kinds.tolist()}, got {variant!r}")
+        chosen = np.asarray(runs["variant"]) == variant
+    plt = _plt()
     na, nb = len(va), len(vb)
-    per_point = len(runs["index"]) // (na * nb)
-    point = runs["index"] // per_point
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for ax, (loop, label) in zip(axes, (("nominal", "nominal"), ("nn", "with NN")), strict=False):
         Z = np.full((na, nb), np.nan)
-        for ia in range(na):
-            for ib in range(nb):
-                sel = point == ia * nb + ib
+        for a in range(na):
+            for b in range(nb):
+                sel = chosen & (ia == a) & (ib == b)
                 ok = runs[f"{loop}_status"][sel] == 0
                 if quantity == "bounded_rate":
-                    Z[ia, ib] = ok.mean() if sel.any() else np.nan
+                    Z[a, b] = ok.mean() if sel.any() else np.nan
                 else:
                     v = runs[f"{loop}_rms_error"][sel][ok]
-                    Z[ia, ib] = np.median(v) if v.size else np.nan
+                    Z[a, b] = np.median(v) if v.size else np.nan
         im = ax.pcolormesh(_edges(vb), _edges(va), Z, shading="flat",
                            vmin=0 if quantity == "bounded_rate" else None,
                            vmax=1 if quantity == "bounded_rate" else None,
                            cmap="RdYlGn" if quantity == "bounded_rate" else "viridis_r")  # fmt: skip
-        ax.set_title(f"{label}: {quantity.replace('_', ' ')}")
+        title = f"{label}: {quantity.replace('_', ' ')}"
+        if variant is not None:
+            what = plan.variants[variant] if plan is not None else ()
+            title += "\n" + (", ".join(f"{k} = {v}" for k, v in what) or f"variant {variant}")
+        ax.set_title(title)
         ax.set_xlabel(pb)
         fig.colorbar(im, ax=ax)
     axes[0].set_ylabel(pa)
     fig.tight_layout()
     return fig
+
+
+def _grid_position(column: np.ndarray, values: Sequence, path: str) -> np.ndarray:
+    """Each run's position in ``values``, from its own grid value."""
+    values = np.asarray(values, float)
+    match = np.isclose(column[:, None], values[None, :], rtol=1e-6, atol=0)
+    if not np.all(match.sum(axis=1) == 1):
+        raise ValueError(f"`runs` do not hold the grid of {path} (values {values.tolist()})")
+    return np.argmax(match, axis=1)
 
 
 def _edges(v) -> np.ndarray:

@@ -705,3 +705,45 @@ def test_vector_bounds_are_compared_entry_by_entry():
     assert e.value.key == "perturbation 'plant_x0'"
     with pytest.raises(nj.ScenarioError, match="relative must be >= 0"):
         nj.Perturbation("plant_x0", "uniform", relative=np.array([0.1, -0.1, 0.1]))
+
+
+def test_sweep_map_places_runs_by_their_grid_values_in_each_variant():
+    # a 2-D grid with a structural variant: the map placed runs by their index //
+    # (rows / points), which mixed the variants (found by a review in session 23).
+    # Against single runs at each grid point
+    from nmp_jax import plots
+
+    amps, z11 = [0.5, 40.0], [0.5, 0.9]
+    perts = [
+        Perturbation("command.amplitude", "grid", values=amps),
+        Perturbation("plant.z1_z1", "grid", values=z11),
+        Perturbation("network.hidden", "structural", values=[3, 5]),
+    ]
+    sc = short_scenario()
+    res = sweep(sc, perts, n=1, key=0, progress=False)
+
+    def at(a, z, hidden):
+        return dataclasses.replace(
+            sc,
+            command=dataclasses.replace(sc.command, amplitude=a),
+            plant=dataclasses.replace(sc.plant, z1_z1=z),
+            network=dataclasses.replace(sc.network, hidden=hidden),
+        )
+
+    statuses = set()
+    for j, hidden in enumerate((3, 5)):
+        fig = plots.sweep_map(res, variant=j)
+        assert fig.axes[0].get_title().endswith("network.hidden = " + str(hidden))
+        for ax, nominal in zip(fig.axes[:2], (True, False), strict=True):
+            got = np.asarray(ax.collections[0].get_array()).reshape(2, 2)
+            want = np.empty((2, 2))
+            for ia, a in enumerate(amps):
+                for ib, z in enumerate(z11):
+                    s = at(a, z, hidden)
+                    s = nj.nominal_scenario(s) if nominal else s
+                    want[ia, ib] = nj.run(s).status_name == "finished"
+            np.testing.assert_array_equal(got, want, err_msg=f"variant {j}, nominal {nominal}")
+            statuses |= set(want.ravel())
+    assert statuses == {0.0, 1.0}, "the grid should hold both bounded and diverged points"
+    with pytest.raises(ValueError, match="`variant`"):
+        plots.sweep_map(res)  # two variants pooled
