@@ -15,6 +15,7 @@ import itertools
 import json
 import math
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -849,8 +850,8 @@ def sweep(
             path = None if chunk_dir is None else chunk_dir / f"chunk_{chunk_id:06d}.npz"
             chunk_id += 1
             if path is not None and resume and path.exists():
-                with np.load(path) as f:
-                    parts.append(dict(f))
+                expected = first_index + np.arange(start, stop), vi, len(plan.param_names)
+                parts.append(_read_chunk(path, *expected, parts[0] if parts else None))
                 if bar is not None:
                     bar.update(stop - start)
                 continue
@@ -881,6 +882,42 @@ def sweep(
     if out is not None and lead:
         result.save(out)
     return result
+
+
+#: what every chunk holds (and ``trace_*`` where the sweep saves traces)
+CHUNK_KEYS = frozenset(
+    {"index", "variant", "params"} | {f"{lp}_{m}" for lp in ("nn", "nominal") for m in METRICS}
+)
+
+
+def _read_chunk(
+    path: Path, index: np.ndarray, variant: int, n_params: int, like: dict | None
+) -> dict[str, np.ndarray]:
+    """A finished chunk that a resumed sweep reads back, checked to be the chunk of these
+    runs (``index``, ``variant``): a truncated file, another command's ``.npz`` or
+    garbage is an error naming the file (they were internal errors, or NumPy's
+    message on pickles, before session 23)."""
+    fix = "delete it to run its runs again, or use --no-resume"
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            part = dict(f)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise ScenarioError(
+            str(path), f"cannot be read as a sweep chunk ({one_line(str(e), 60)}); {fix}"
+        ) from None
+    keys = set(part)
+    problem = None
+    if not CHUNK_KEYS <= keys or (like is not None and keys != set(like)):
+        problem = f"holds other arrays ({sorted(keys ^ (set(like) if like else CHUNK_KEYS))[:3]})"
+    elif any(np.shape(v)[:1] != index.shape for v in part.values()):
+        problem = f"does not hold {index.size} runs"
+    elif np.shape(part["params"])[1:] != (n_params,):
+        problem = f"holds other parameters ({np.shape(part['params'])[1:]})"
+    elif not (np.array_equal(part["index"], index) and np.all(part["variant"] == variant)):
+        problem = f"holds other runs than {index[0]}-{index[-1]} of variant {variant}"
+    if problem:
+        raise ScenarioError(str(path), f"is not a chunk of this sweep: it {problem}; {fix}")
+    return part
 
 
 def _shard_runs(tree: Any, sharding: NamedSharding) -> Any:

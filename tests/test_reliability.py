@@ -32,6 +32,7 @@ from helpers import (
     INF,
     MALFORMED_TOML,
     UNSTABLE_COMP,
+    assert_same_runs,
     to_toml,
     toml_value,
 )
@@ -249,6 +250,36 @@ def test_cli_names_an_unreadable_file_it_would_resume_from(
     assert rc == 2
     line = _one_clean_line(err)
     assert line.startswith("nmp-jax: error: ") and str(out / file) in line, line
+
+
+def test_cli_names_a_damaged_sweep_chunk_and_reruns_it_once_deleted(tmp_path, capsys):
+    # found by a review in session 23: a truncated chunk or another command's .npz was
+    # an internal error (exit 1), garbage NumPy's message on pickles, and another
+    # chunk's file was read as these runs
+    cfg, out = tmp_path / "short.toml", tmp_path / "out"
+    cfg.write_text(to_toml(SHORT))
+    argv = ["sweep", "--config", str(cfg), "--n", "4", "--chunk-size", "2", "--no-progress",
+            "--out", str(out)]  # fmt: skip
+    assert _cli(argv, capsys)[0] == 0
+    with np.load(out / "runs.npz") as f:
+        whole = dict(f)
+    chunk = out / "chunks" / "chunk_000001.npz"
+    good = chunk.read_bytes()
+    damage = {
+        "truncated": lambda: chunk.write_bytes(good[:3000]),
+        "garbage": lambda: chunk.write_text("garbage"),
+        "another npz": lambda: np.savez(chunk, t=np.zeros(3), y=np.zeros(3)),
+        "another chunk": lambda: chunk.write_bytes((out / "chunks" / "chunk_000000.npz").read_bytes()),
+    }  # fmt: skip
+    for name, spoil in damage.items():
+        spoil()
+        rc, err = _cli(argv, capsys)
+        line = _one_clean_line(err)
+        assert rc == 2 and line.startswith(f"nmp-jax: error: {chunk}"), (name, line)
+    chunk.unlink()
+    assert _cli(argv, capsys)[0] == 0
+    with np.load(out / "runs.npz") as f:
+        assert_same_runs(dict(f), whole)
 
 
 def test_cli_unexpected_error_is_one_line_unless_asked(monkeypatch, tmp_path, capsys):
