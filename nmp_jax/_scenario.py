@@ -564,8 +564,10 @@ def out_of_bounds(path: str, value: Any) -> tuple[Any, str] | None:
         return None
     test, what = BOUNDS[path]
     for x in np.ravel(np.asarray(value)):
-        if not test(x.item()):
-            return x.item(), what
+        # an integer past int64 (a TOML 2**64) is a Python int in an object array
+        x = x.item() if isinstance(x, np.generic) else x
+        if not test(x):
+            return x, what
     return None
 
 

@@ -59,6 +59,8 @@ class Status(enum.IntEnum):
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
 MAX_SAMPLES = 2**31 - 1
+#: diffrax counts its steps in int32
+MAX_STEPS = 2**31 - 1
 #: the most samples a Result saves: a typo in t1 would otherwise exhaust memory
 MAX_SAVED = 10**7
 #: checkpointing schemes of :class:`SimulationConfig`
@@ -165,6 +167,8 @@ class SimulationConfig(eqx.Module):
                 f"`substeps` must be at most {MAX_SUBSTEPS}, got {self.substeps}; for finer "
                 "steps use `adaptive = true`."
             )
+        if self.max_steps > MAX_STEPS:
+            raise ValueError(f"`max_steps` must be at most {MAX_STEPS:,}, got {self.max_steps}.")
         if self.checkpoints is not None and (
             isinstance(self.checkpoints, bool)
             or not isinstance(self.checkpoints, int)

@@ -418,6 +418,10 @@ BAD_DICTS = [
     ("hidden-zero", {"network": {"hidden": 0}}, "network.hidden", ">= 1"),
     ("hidden-huge", {"network": {"hidden": 10**9}}, "network.hidden", "weights"),
     ("window-huge", {"network": {"window": 10**6}}, "network.window", "weights"),
+    # found by a review in session 23: integers past int64 were internal errors
+    ("hidden-past-int64", {"network": {"hidden": 10**20}}, "network.hidden", "weights"),
+    ("seed-past-int64", {"network": {"init_seed": 2**64}}, "network.init_seed", "[0, 2**31)"),
+    ("max-steps-past-int64", {"simulation": {"solver": "dopri5", "adaptive": True, "max_steps": 10**30}}, "simulation.max_steps", "at most"),
     ("delay-huge", {"network": {"delay": 1e5}}, "network.delay", "sample periods"),
     ("buffer-huge", {"network": {"delay": 1e3, "window": 1000}}, "network.delay", "ring buffer"),
     ("command-period-zero", {"command": {"period": 0.0}}, "command.period", "> 0"),
