@@ -245,7 +245,7 @@ def _default_traces(K: int, most: int = 100) -> int:
 
 def cmd_sweep(args) -> int:
     from nmp_jax import plots
-    from nmp_jax._scenario import require_seed
+    from nmp_jax._scenario import ScenarioError, require_seed
     from nmp_jax._sweep import default_perturbations, load_sweep_file, sweep
 
     scenario = _load(args.config)
@@ -256,16 +256,22 @@ def cmd_sweep(args) -> int:
         perturbations = default_perturbations(scenario)
     n = args.n if args.n is not None else settings.get("n", 1000)
     seed = args.seed if args.seed is not None else settings.get("seed", 0)
-    require_seed("seed", seed)
+    require_seed("--seed" if args.seed is not None else "sweep.seed", seed)
     chunk = args.chunk_size if args.chunk_size is not None else settings.get("chunk_size", 256)
     K = scenario.simulation.num_samples(scenario.sample_period)
     traces = settings.get("traces", _default_traces(K))
     out = Path(args.out)
     t0 = time.perf_counter()
-    result = sweep(
-        scenario, perturbations, n, seed, chunk_size=chunk, out=out, resume=not args.no_resume,
-        traces=traces, progress=not args.no_progress,
-    )  # fmt: skip
+    try:
+        result = sweep(
+            scenario, perturbations, n, seed, chunk_size=chunk, out=out,
+            resume=not args.no_resume, traces=traces, progress=not args.no_progress,
+        )  # fmt: skip
+    except ScenarioError as e:
+        # a setting the sweep file gave (not overridden by an option): named as its key
+        if e.key in settings and getattr(args, e.key, None) is None:
+            raise ScenarioError(f"sweep.{e.key}", str(e).split(": ", 1)[1]) from None
+        raise
     wall = time.perf_counter() - t0
     runs = result.runs
     plots.sweep_envelope(runs).savefig(out / "envelope.png", dpi=120)

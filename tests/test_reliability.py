@@ -178,6 +178,9 @@ CLI_BAD_SWEEPS = [
     ("grid-with-relative", "[[perturbation]]\npath = 'network.F'\nkind = 'grid'\nvalues = [1.0]\nrelative = 0.1\n", "'network.F'.relative: does not apply to kind = 'grid'"),
     ("seed-grid-fraction", "[[perturbation]]\npath = 'network.init_seed'\nkind = 'grid'\nvalues = [0.5, 1]\n", "'network.init_seed'.values: network.init_seed is an integer setting: give whole numbers, got 0.5"),
     ("seed-relative", "[[perturbation]]\npath = 'network.init_seed'\nrelative = 0.1\n", "network.init_seed is an integer setting: it takes kind = 'uniform'"),
+    # the file's [sweep] settings named as its keys (they were `traces`, `seed`)
+    ("traces-not-a-divisor", "[sweep]\ntraces = 7\n", "sweep.traces: must divide the number of samples"),
+    ("seed-huge", "[sweep]\nseed = 99999999999999999999999\n", "sweep.seed: must be an integer"),
 ]  # fmt: skip
 
 
