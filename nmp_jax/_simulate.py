@@ -547,9 +547,9 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
             "(about 200 bytes each); raise it (the statistics still cover every sample)."
         )
     Ts = loop.sample_period
-    solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol)
-    tableau = tableau_of(config.solver)
     dtype = loop.initial_state().plant.dtype
+    solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol, dtype=dtype)
+    tableau = tableau_of(config.solver)
     zero = jnp.zeros((), dtype)
     if not config.adaptive and tableau is not None and config.stepper == "unrolled":
         x0, to_state, advance = _lowered_path(loop, config, tableau)

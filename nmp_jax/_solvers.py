@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import diffrax
 import jax
+import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 
 _rk4_tableau = diffrax.ButcherTableau(
     a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
@@ -134,12 +136,16 @@ ADAPTIVE_SOLVERS: tuple[str, ...] = tuple(s for s in SOLVERS if s not in ("rk4",
 
 
 def make_solver(
-    name: str, *, root_rtol: float = 1e-8, root_atol: float = 1e-8
+    name: str, *, root_rtol: float = 1e-8, root_atol: float = 1e-8, dtype: Any = None
 ) -> diffrax.AbstractSolver:
     """The solver called ``name`` (one of :data:`SOLVERS`).
 
     Implicit solvers get a ``VeryChord`` root finder with the given tolerances (on
-    fixed steps there is no step-size controller to lend its tolerances).
+    fixed steps there is no step-size controller to lend its tolerances). Below float64
+    they get optimistix's ``Chord`` instead, with the tolerances at least 100 ulps:
+    ``VeryChord``'s rate test judges the iteration diverged once its corrections reach
+    float32 roundoff, so fixed-step Kvaerno runs failed within their first steps
+    (measured in session 23, with tolerances floored or not).
 
     Parameters
     ----------
@@ -147,14 +153,20 @@ def make_solver(
         The solver's name.
     root_rtol, root_atol
         Tolerances of an implicit solver's root finder (ignored by explicit ones).
+    dtype
+        The state's floating dtype (``None``: float64's root finder).
     """
     if name == "euler":
         return diffrax.Euler()
     if name in _EXPLICIT:
         return _EXPLICIT[name]()
-    if name in _IMPLICIT:
+    if name not in _IMPLICIT:
+        raise ValueError(f"unknown `solver` {name!r}; choose one of {SOLVERS}.")
+    if dtype is None or jnp.finfo(dtype).bits >= 64:
         return _IMPLICIT[name](root_finder=diffrax.VeryChord(rtol=root_rtol, atol=root_atol))
-    raise ValueError(f"unknown `solver` {name!r}; choose one of {SOLVERS}.")
+    floor = 100 * float(jnp.finfo(dtype).eps)
+    chord = optx.Chord(rtol=max(root_rtol, floor), atol=max(root_atol, floor))
+    return _IMPLICIT[name](root_finder=chord)
 
 
 def solver_order(name: str) -> int:

@@ -721,6 +721,35 @@ def test_float32_accuracy_against_float64(tmp_path, paper_run):
     assert rel < F32_REL_RMS
 
 
+F32_IMPLICIT = """
+import sys, numpy as np, jax, equinox as eqx
+import nmp_jax as nj
+assert not jax.config.jax_enable_x64
+out = {}
+for solver in ("kvaerno3", "kvaerno5"):
+    sc = eqx.tree_at(lambda s: s.simulation, nj.Scenario(), nj.SimulationConfig(t1=3.0, solver=solver))
+    r = nj.run(sc)
+    assert r.y.dtype == np.float32, r.y.dtype
+    out[solver] = [int(r.status), float(nj.tracking_rms(r))]
+np.save(sys.argv[1], np.asarray([out["kvaerno3"], out["kvaerno5"]]))
+"""
+
+
+def test_fixed_step_implicit_solvers_run_in_float32(tmp_path):
+    # found by a review in session 23: VeryChord judged its Newton iteration diverged at
+    # float32 roundoff, and both runs were solver_failure within 0.01 s. Against float64
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    out = tmp_path / "f32.npy"
+    subprocess.run([sys.executable, "-c", F32_IMPLICIT, str(out)], check=True, env=env, timeout=600)
+    got = np.load(out)
+    for (status, rms), solver in zip(got, ("kvaerno3", "kvaerno5"), strict=True):
+        cfg = nj.SimulationConfig(t1=3.0, solver=solver)
+        r64 = nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
+        assert status == nj.Status.FINISHED == int(r64.status), solver
+        rms64 = float(nj.tracking_rms(r64))
+        assert 1e-9 < abs(rms - rms64) / rms64 < 1e-3, (solver, rms, rms64)  # float32 ran
+
+
 def _compiled(scenario: nj.Scenario):
     loop = nj.build(scenario)
     dyn, static = eqx.partition(loop, eqx.is_array)
