@@ -59,8 +59,10 @@ class Status(enum.IntEnum):
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
 MAX_SAMPLES = 2**31 - 1
-#: diffrax counts its steps in int32
-MAX_STEPS = 2**31 - 1
+#: the most steps an adaptive interval may take: a 64-bit count (and at most
+#: 2**31 - 1 without jax_enable_x64, checked by `simulate`, as diffrax counts in JAX's
+#: default integer)
+MAX_STEPS = 2**63 - 1
 #: the most samples a Result saves: a typo in t1 would otherwise exhaust memory
 MAX_SAVED = 10**7
 #: checkpointing schemes of :class:`SimulationConfig`
@@ -545,6 +547,12 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
         raise ValueError(
             f"`save_every`={S} saves {K // S} of the {K} samples, more than {MAX_SAVED} "
             "(about 200 bytes each); raise it (the statistics still cover every sample)."
+        )
+    most = int(jnp.iinfo(jnp.asarray(0).dtype).max)  # int32 without jax_enable_x64
+    if config.adaptive and config.max_steps > most:
+        raise ValueError(
+            f"`max_steps`={config.max_steps} is more than {most:,}, the largest step count "
+            "of JAX's default integer here (int32 without jax_enable_x64)."
         )
     Ts = loop.sample_period
     dtype = loop.initial_state().plant.dtype

@@ -930,11 +930,24 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
 # -- the optimiser loop -----------------------------------------------------------------
 
 
-def _tune_step(objective, optimizer, theta, opt_state, mode):
+def _tune_step(objective, optimizer, theta, opt_state, mode, takes_loss):
     # the gradient is :func:`gradient`'s own compiled program (one compile serves both),
     # the update a program of its own
     loss, g = _gradient(objective, theta, mode)
-    return (*_update(optimizer, objective, theta, opt_state, g, loss), loss)
+    if takes_loss:
+        return (*_update_given_loss(optimizer, objective, theta, opt_state, g, loss), loss)
+    return (*_update(optimizer, theta, opt_state, g), loss)
+
+
+def _takes_loss(optimizer, theta, opt_state) -> bool:
+    """Whether ``optimizer.update`` needs the loss (``value``, ``grad``, ``value_fn``:
+    optax's line searches, ``reduce_on_plateau``); without it, its trace is a
+    ``TypeError`` naming the missing argument."""
+    try:
+        jax.eval_shape(lambda: optimizer.update(theta, opt_state, theta))
+    except TypeError:
+        return True
+    return False
 
 
 def _optimizer_update(optimizer, g, state, theta, value, value_fn, **fn_kwargs):
@@ -946,14 +959,25 @@ def _optimizer_update(optimizer, g, state, theta, value, value_fn, **fn_kwargs):
     return opt.update(g, state, theta, value=value, grad=g, value_fn=value_fn, **fn_kwargs)
 
 
-@eqx.filter_jit
-def _update(optimizer, objective, theta, opt_state, g, loss):
+def _guarded(g):
     # a diverged run has a finite loss by construction; guard the update anyway, and
-    # report the norm before the guard (a NaN shows in the history). A line search
-    # evaluates `objective` (and differentiates it, by JAX's reverse mode) inside
-    # this program; other optimisers never call it
+    # report the norm before the guard (a NaN shows in the history)
     norm = optax.tree.norm(g)
-    g = jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
+    return jax.tree_util.tree_map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g), norm
+
+
+@eqx.filter_jit
+def _update(optimizer, theta, opt_state, g):
+    g, norm = _guarded(g)
+    updates, opt_state = optimizer.update(g, opt_state, theta)
+    return optax.apply_updates(theta, updates), opt_state, norm
+
+
+@eqx.filter_jit
+def _update_given_loss(optimizer, objective, theta, opt_state, g, loss):
+    # a line search evaluates `objective` (and differentiates it, by JAX's reverse
+    # mode) inside this program
+    g, norm = _guarded(g)
     updates, opt_state = _optimizer_update(optimizer, g, opt_state, theta, loss, objective)
     return optax.apply_updates(theta, updates), opt_state, norm
 
@@ -1005,11 +1029,14 @@ def _optimizer_probe(optimizer: optax.GradientTransformation, theta) -> np.ndarr
         leaves = jax.tree_util.tree_leaves
         return sum(jnp.vdot(a, b) for a, b in zip(leaves(slope), leaves(p), strict=True))
 
-    update = jax.jit(
-        lambda g, state, theta: _optimizer_update(
-            optimizer, g, state, theta, linear(theta, g), linear, slope=g
-        )
-    )
+    def update(g, state, theta):
+        return _optimizer_update(optimizer, g, state, theta, linear(theta, g), linear, slope=g)
+
+    # an optimiser that takes the loss compiled (a line search's loops, eagerly: 26 s);
+    # the others not: a schedule's float32 arithmetic rounds otherwise under jit (2e-7),
+    # and the probes of folders written before session 23 must still match (at 1e-9)
+    if _takes_loss(optimizer, theta, state):
+        update = jax.jit(update)
     out = []
     for k in range(PROBE_UPDATES):
         # varying in sign and size, so that momentum and normalisation show too; the
@@ -1170,8 +1197,10 @@ def tune(
             theta, opt_state = jax.tree_util.tree_unflatten(treedef, flat)
     grad_objective = _for_mode(_designed(objective), mode)
 
+    takes_loss = _takes_loss(optimizer, theta, opt_state)
+
     def step(theta, opt_state):
-        return _tune_step(grad_objective, optimizer, theta, opt_state, mode)
+        return _tune_step(grad_objective, optimizer, theta, opt_state, mode, takes_loss)
 
     bar = None
     if progress:

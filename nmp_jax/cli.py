@@ -278,7 +278,7 @@ def cmd_sweep(args) -> int:
     plots.sweep_histogram(runs).savefig(out / "histogram.png", dpi=120)
     written = ["summary.json", "runs.npz", "envelope.png", "histogram.png"]
     if len(result.plan.grids) == 2:
-        # one pair of maps per structural variant (map_bounded_1.png, ...)
+        # one pair of maps per structural variant (map_bounded_0.png, ...)
         several = len(result.plan.variants) > 1
         for j in range(len(result.plan.variants)) if several else (None,):
             suffix = "" if j is None else f"_{j}"

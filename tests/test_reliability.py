@@ -732,10 +732,17 @@ for solver in ("kvaerno3", "kvaerno5"):
     assert r.y.dtype == np.float32, r.y.dtype
     out[solver] = [int(r.status), float(nj.tracking_rms(r))]
 np.save(sys.argv[1], np.asarray([out["kvaerno3"], out["kvaerno5"]]))
+# a step count past int32, which diffrax counts in here: named (an OverflowError in jit)
+cfg = nj.SimulationConfig(t1=0.1, solver="dopri5", adaptive=True, max_steps=2**31)
+try:
+    nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
+    raise AssertionError("max_steps = 2**31 ran in float32 mode")
+except ValueError as e:
+    assert str(e).startswith("`max_steps`=2147483648 is more than 2,147,483,647"), e
 """
 
 
-def test_fixed_step_implicit_solvers_run_in_float32(tmp_path):
+def test_float32_runs_implicit_solvers_and_names_a_step_count_past_int32(tmp_path):
     # found by a review in session 23: VeryChord judged its Newton iteration diverged at
     # float32 roundoff, and both runs were solver_failure within 0.01 s. Against float64
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
@@ -748,6 +755,15 @@ def test_fixed_step_implicit_solvers_run_in_float32(tmp_path):
         assert status == nj.Status.FINISHED == int(r64.status), solver
         rms64 = float(nj.tracking_rms(r64))
         assert 1e-9 < abs(rms - rms64) / rms64 < 1e-3, (solver, rms, rms64)  # float32 ran
+    # in float64 such a count runs (a first version of session 23 refused it), as the
+    # default does
+    runs = [
+        nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(),
+                           nj.SimulationConfig(t1=0.1, solver="dopri5", adaptive=True, max_steps=m)))
+        for m in (4096, 2**40)
+    ]  # fmt: skip
+    assert runs[0].status_name == runs[1].status_name == "finished"
+    np.testing.assert_array_equal(runs[0].y, runs[1].y)
 
 
 def _compiled(scenario: nj.Scenario):

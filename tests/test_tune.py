@@ -358,6 +358,22 @@ def test_resuming_with_other_parameters_names_the_folder(tmp_path, all_params):
     assert len(res.history["loss"]) == 2
 
 
+def test_the_optimizer_probe_of_a_schedule_is_that_of_folders_written_before():
+    # the probe as sessions 21-22 computed it: optax's own update, called eagerly. A
+    # first version of session 23 compiled it, which moved a float32 schedule by 2e-7
+    # and refused to resume such folders (found by a review)
+    theta = {"network.F": jnp.asarray(np.log(10.0)), "network.G": jnp.asarray(np.log(10.0))}
+    sched = optax.adam(optax.exponential_decay(0.05, 10, 0.5))
+    state, old = sched.init(theta), []
+    for k in range(nj._tune.PROBE_UPDATES):
+        g = jax.tree_util.tree_map(lambda a, k=k: jnp.full_like(a, 0.5 * np.cos(1.7 * k)), theta)
+        updates, state = sched.update(g, state, theta)
+        theta = optax.apply_updates(theta, updates)
+        old += [np.ravel(np.asarray(u, float)) for u in jax.tree_util.tree_leaves(updates)]
+    start = {k: jnp.asarray(np.log(10.0)) for k in theta}
+    np.testing.assert_array_equal(nj._tune._optimizer_probe(sched, start), np.concatenate(old))
+
+
 def _cvar_objective():
     """A CVaR over the worst 2 of 4 runs, tuning F, and its draws' scenarios."""
     perts = (Perturbation("command.amplitude", "uniform", low=0.5, high=1.5),)
