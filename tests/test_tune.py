@@ -662,7 +662,9 @@ def test_bad_theta_and_optimizer_are_named(all_params):
 @pytest.mark.parametrize(
     "make",
     [
-        optax.lbfgs,  # a line search: takes value, grad and value_fn
+        # a line search: takes value, grad and value_fn; slow (its compile holds the
+        # reverse-mode gradient of the simulation: 75 s), the next case takes the loss
+        pytest.param(optax.lbfgs, marks=pytest.mark.slow),
         lambda: optax.chain(optax.sgd(2.0), optax.contrib.reduce_on_plateau(patience=1)),
     ],
     ids=["lbfgs", "reduce_on_plateau"],
