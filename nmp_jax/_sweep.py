@@ -468,7 +468,7 @@ def draw_varies(p: Perturbation, nominal: Any) -> bool:
 
     if nominal is not None and jnp.issubdtype(jnp.result_type(nominal), jnp.integer):
         if p.kind != "uniform" or p.relative is not None:
-            return True  # not a draw of an integer setting: `_draw` names it
+            return True  # not a draw of an integer setting: `make_plan` names it
         return some(np.asarray(p.low, int) != np.asarray(p.high, int))
     if p.kind == "uniform" and p.relative is None:
         return some(np.not_equal(p.high, p.low))
@@ -491,11 +491,8 @@ def _draw(nominal: jax.Array, p: Perturbation, key: jax.Array) -> jax.Array:
     # one random number per entry of a vector setting, or one for all (`shared`)
     shape = () if p.shared else jnp.shape(nominal)
     if jnp.issubdtype(dtype, jnp.integer):
-        # integer settings (seeds): uniform integers in [low, high]
-        if p.kind != "uniform" or p.relative is not None:
-            raise ScenarioError(
-                p.path, "an integer setting takes kind = 'uniform' with low and high"
-            )
+        # integer settings (seeds): uniform integers in [low, high] (make_plan refuses
+        # other draws of them)
         # [low - 1, high) + 1: `high + 1` would wrap at the largest seed (2**31 - 1) in
         # int32; the same draws as on [low, high + 1) (randint reads the span only)
         lo, hi = (np.asarray(b, np.int64).astype(dtype) for b in (np.subtract(p.low, 1), p.high))
