@@ -474,9 +474,21 @@ def run(scenario: Scenario, *, network_enabled: bool | None = None) -> Result:
     """
     require_instance("scenario", scenario, Scenario)
     check_concrete(scenario, network_enabled=network_enabled)
+    try:
+        scenario.simulation.check_run(scenario.sample_period)
+    except ValueError as e:
+        raise _simulation_error(e) from None
     d, verdicts = _design_verdicts(scenario)
     raise_failed_checks(scenario, verdicts)  # with the key, where they are concrete
     return _run(scenario, checked(d, verdicts), network_enabled)
+
+
+def _simulation_error(e: ValueError) -> ScenarioError:
+    """``e`` from :class:`SimulationConfig`, keyed ``simulation.<field>``: its messages
+    open with the offending field in backticks."""
+    name = str(e).split("`")[1] if str(e).startswith("`") else ""
+    known = name in SCHEMA["simulation"]
+    return ScenarioError(f"simulation.{name}" if known else "simulation", str(e))
 
 
 @eqx.filter_jit
@@ -693,16 +705,9 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     Ts = sim.pop("sample_period", 0.01)
     try:
         simulation = SimulationConfig(**sim)
-    except ValueError as e:
-        # SimulationConfig's messages open with the offending field in backticks
-        name = str(e).split("`")[1] if str(e).startswith("`") else ""
-        known = name in SCHEMA["simulation"]
-        raise ScenarioError(f"simulation.{name}" if known else "simulation", str(e)) from None
-    try:
         simulation.num_samples(Ts)
     except ValueError as e:
-        key = "simulation.save_every" if "save_every" in str(e) else "simulation.t1"
-        raise ScenarioError(key, str(e)) from None
+        raise _simulation_error(e) from None
 
     # -- command
     if "kind" in cmd:

@@ -200,6 +200,27 @@ class SimulationConfig(eqx.Module):
             )
         return K
 
+    def check_run(self, sample_period: float) -> int:
+        """:meth:`num_samples`, also checked for what :func:`simulate` stores and counts.
+
+        Raises ``ValueError`` opening with the offending field in backticks.
+        """
+        K = self.num_samples(sample_period)
+        S = self.save_every
+        if K // S > MAX_SAVED:
+            # a saved sample of the example is 25 float64 numbers: 10^7 of them are 2 GB
+            raise ValueError(
+                f"`save_every`={S} saves {K // S} of the {K} samples, more than {MAX_SAVED} "
+                "(about 200 bytes each); raise it (the statistics still cover every sample)."
+            )
+        most = int(jnp.iinfo(jnp.asarray(0).dtype).max)  # int32 without jax_enable_x64
+        if self.adaptive and self.max_steps > most:
+            raise ValueError(
+                f"`max_steps`={self.max_steps} is more than {most:,}, the largest step count "
+                "of JAX's default integer here (int32 without jax_enable_x64)."
+            )
+        return K
+
 
 class RunningMetrics(eqx.Module):
     """Statistics accumulated at *every* sample instant while the run is alive, so they
@@ -540,20 +561,8 @@ def simulate(loop: ClosedLoop, config: SimulationConfig | None = None) -> Result
     config = SimulationConfig() if config is None else config
     require_instance("loop", loop, ClosedLoop)
     require_instance("config", config, SimulationConfig)
-    K = config.num_samples(loop.sample_period)
+    K = config.check_run(loop.sample_period)
     S = config.save_every
-    if K // S > MAX_SAVED:
-        # a saved sample of the example is 25 float64 numbers: 10^7 of them are 2 GB
-        raise ValueError(
-            f"`save_every`={S} saves {K // S} of the {K} samples, more than {MAX_SAVED} "
-            "(about 200 bytes each); raise it (the statistics still cover every sample)."
-        )
-    most = int(jnp.iinfo(jnp.asarray(0).dtype).max)  # int32 without jax_enable_x64
-    if config.adaptive and config.max_steps > most:
-        raise ValueError(
-            f"`max_steps`={config.max_steps} is more than {most:,}, the largest step count "
-            "of JAX's default integer here (int32 without jax_enable_x64)."
-        )
     Ts = loop.sample_period
     dtype = loop.initial_state().plant.dtype
     solver = make_solver(config.solver, root_rtol=config.rtol, root_atol=config.atol, dtype=dtype)

@@ -438,6 +438,10 @@ BAD_DICTS = [
     ("controller-half", {"controller": {"den": [1.0, 2.6]}}, "controller", "both num and den"),
     ("compensator-partial", {"compensator": {"A": [[1.0]]}}, "compensator", "all of A, B, c, d"),
     ("lqr-R-zero", {"compensator": {"lqr_R": 0.0}}, "compensator.lqr_R", "> 0"),
+    # its computed L has entries near 1e289 and eigenvalues to +9e144 (numpy); before
+    # session 24 the unbalanced Lyapunov test passed it, and the observer check blamed
+    # observer.speed, a key the file never set
+    ("lqr-R-tiny", {"compensator": {"enabled": True, "lqr_R": 1e-300}}, "compensator", "L of (26) is not Hurwitz"),
     ("init-seed-huge", {"network": {"init_seed": 2**40}}, "network.init_seed", "2**31"),
 ]  # fmt: skip
 

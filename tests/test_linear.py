@@ -182,3 +182,19 @@ def test_is_hurwitz_random(seed):
     expected = bool(np.all(np.linalg.eigvals(A).real < 0))
     assert expected == (seed % 2 == 0)
     assert bool(nj.is_hurwitz(jnp.asarray(A))) is expected
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_is_hurwitz_badly_scaled(seed):
+    # D A D^-1 has A's eigenvalues (the truth, from numpy on the unscaled A) with states
+    # up to 1e40 apart. Before session 24 (no balancing) 13 % of such matrices scaled
+    # 1e20 apart got the wrong verdict, and the compensator of lqr_R = 1e-300 passed
+    rng = np.random.default_rng(1000 + seed)
+    n = int(rng.integers(2, 6))
+    A = rng.standard_normal((n, n))
+    shift = np.max(np.linalg.eigvals(A).real) + (-1) ** seed * rng.uniform(0.05, 1.0)
+    A = A - shift * np.eye(n)
+    expected = bool(np.all(np.linalg.eigvals(A).real < 0))
+    assert expected == (seed % 2 == 0)
+    D = 10.0 ** rng.uniform(-20, 20, n)
+    assert bool(nj.is_hurwitz(jnp.asarray(A * D[:, None] / D[None, :]))) is expected

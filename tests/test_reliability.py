@@ -57,6 +57,9 @@ CLI_BAD = (
     [(name, data, key) for name, data, key, _ in BAD_DICTS]
     + [(name, data, "controller") for name, data, _ in BAD_CONTROLLERS]
     + [("compensator-L-unstable", {"compensator": UNSTABLE_COMP}, "compensator")]
+    # the file loads (a sweep saves no trace); the run is refused. Keyed `save_every`
+    # (simulate's argument) before session 24
+    + [("saves-too-many-samples", {"simulation": {"t1": 2e5}}, "simulation.save_every")]
 )
 
 
@@ -737,8 +740,9 @@ cfg = nj.SimulationConfig(t1=0.1, solver="dopri5", adaptive=True, max_steps=2**3
 try:
     nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
     raise AssertionError("max_steps = 2**31 ran in float32 mode")
-except ValueError as e:
-    assert str(e).startswith("`max_steps`=2147483648 is more than 2,147,483,647"), e
+except nj.ScenarioError as e:
+    assert e.key == "simulation.max_steps", e
+    assert str(e).startswith("simulation.max_steps: `max_steps`=2147483648 is more than 2,147,483,647"), e
 """
 
 
@@ -1064,8 +1068,11 @@ def test_legitimate_python_inputs_pass_the_checks():
     assert [t.path for t in nj.resolve_tunables(sc, (n for n in ["F"]))[1]] == ["network.F"]
     # a long horizon's file loads; only a run that would save every sample is refused
     long = nj.loads_scenario("[simulation]\nt1 = 2e5\n")
-    with pytest.raises(ValueError, match="`save_every`"):
+    with pytest.raises(nj.ScenarioError, match="`save_every`") as e:
         nj.run(long)
+    assert e.value.key == "simulation.save_every"  # the file's key, not simulate's argument
+    with pytest.raises(ValueError, match="^`save_every`=1 saves 20000000"):
+        nj.simulate(nj.build(long), long.simulation)  # simulate names its own argument
     loop = nj.build(sc)
     fields = {f.name: getattr(loop, f.name) for f in dataclasses.fields(loop)}
     kw = {k: fields[k] for k in ("plant", "model", "controller", "command", "network", "M0", "N0")}
