@@ -614,7 +614,7 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
     ("adaptive-int", lambda: nj.SimulationConfig(solver="tsit5", adaptive=1), ValueError,
      "adaptive"),
     ("saved-too-many", lambda: nj.run(_R(_SC, simulation=nj.SimulationConfig(t1=1e6))),
-     ValueError, "save_every"),
+     nj.ScenarioError, "simulation.save_every"),
     ("sample-period-0", lambda: nj.Scenario(sample_period=0), nj.ScenarioError,
      "simulation.sample_period"),
     ("sample-period-array", lambda: nj.Scenario(sample_period=jax.numpy.asarray(0.01)),
