@@ -188,7 +188,8 @@ def test_is_hurwitz_random(seed):
 def test_is_hurwitz_badly_scaled(seed):
     # D A D^-1 has A's eigenvalues (the truth, from numpy on the unscaled A) with states
     # up to 1e40 apart. Before session 24 (no balancing) 13 % of such matrices scaled
-    # 1e20 apart got the wrong verdict, and the compensator of lqr_R = 1e-300 passed
+    # 1e20 apart got the wrong verdict (and 11 of these 40), and lqr_R = 1e-300's compensator
+    # passed
     rng = np.random.default_rng(1000 + seed)
     n = int(rng.integers(2, 6))
     A = rng.standard_normal((n, n))
