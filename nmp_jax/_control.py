@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ._design import DesignModel, LinearController, ReferenceModel
+from ._plant import AbstractPlant
 
 _INSTALL_HINT = (
     "python-control is needed for this function (it is an optional extra of nmp_jax); "
@@ -105,8 +106,24 @@ def _fmt_roots(roots) -> str:
     )
 
 
+def _divide_by_monic(D: np.ndarray, Nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``D = P Nm + R`` by long division by the monic ``Nm`` (degree ``q``): ``P`` and
+    the ``q`` coefficients of ``R``, none dropped. ``np.polydiv`` drops leading remainder
+    coefficients below 1e-8 absolute, which lost ``h0`` of models with time constants of
+    1e4 s and more."""
+    q, rem = Nm.size - 1, np.array(D, dtype=float)
+    P = np.zeros(D.size - q)
+    for i in range(P.size):
+        P[i] = rem[i]
+        rem[i : i + q + 1] -= P[i] * Nm
+    return P, rem[P.size :]
+
+
 def _normal_form(name: str, num: np.ndarray, den: np.ndarray, cancel_tol: float) -> DesignModel:
     """``num / den`` (already stripped) -> :class:`DesignModel`; errors name ``name``."""
+    if not (isinstance(cancel_tol, int | float | np.floating) and 0 <= cancel_tol < np.inf):
+        # NaN or a negative tolerance would switch the cancellation test off
+        raise ValueError(f"`cancel_tol` must be a finite number >= 0, got {cancel_tol!r}")
     if den[0] == 0:
         raise ValueError(f"`{name}`: the denominator's leading coefficient is zero")
     if np.all(num == 0):
@@ -134,11 +151,7 @@ def _normal_form(name: str, num: np.ndarray, den: np.ndarray, cancel_tol: float)
     D = den / den[0]
     Nm = num / num[0]
     q = k
-    P, R = np.polydiv(D, Nm)
-    if q == 0:
-        R = np.zeros(0)
-    else:
-        R = np.concatenate([np.zeros(max(0, q - R.size)), R])[-q:]
+    P, R = _divide_by_monic(D, Nm)
     # P = s^r + p_{r-1} s^{r-1} + ... + p_0  (highest power first)
     a = -P[1:][::-1]  # [a_1 .. a_r] = -[p_0 .. p_{r-1}]
     F0 = np.zeros((q, q))
@@ -405,6 +418,8 @@ def design_from_control(
     ValueError
         Naming ``model``, ``controller`` or ``plant`` when a form does not fit.
     """
+    if plant is not None and not isinstance(plant, AbstractPlant):
+        raise TypeError(f"`plant` must be an nmp_jax.AbstractPlant, got {type(plant).__name__}")
     r = None if plant is None else int(plant.relative_degree)
     dm = design_model_from_control(model, relative_degree=r, cancel_tol=cancel_tol)
     if plant is not None and dm.order > int(plant.order):

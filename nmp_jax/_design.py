@@ -4,6 +4,7 @@ the error dynamics (19)-(20)."""
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
@@ -12,6 +13,25 @@ from ._linear import transfer_function_to_ss
 
 def _vec(x) -> Array:
     return jnp.atleast_1d(jnp.asarray(x, dtype=float))
+
+
+def check_normal_form(F0: Array, g0: Array, h0: Array, a: Array, b: Array) -> None:
+    """The shapes of a normal form (2) (``ValueError`` naming the argument), and a
+    nonzero ``b`` where it is concrete (``delta1`` divides by it)."""
+    q = F0.shape[0]
+    if F0.shape != (q, q):
+        raise ValueError(f"`F0` must be square, got shape {F0.shape}.")
+    for name, v in (("g0", g0), ("h0", h0)):
+        if v.shape != (q,):
+            raise ValueError(f"`{name}` must have shape ({q},) to match F0, got {v.shape}.")
+    if a.ndim != 1 or a.shape[0] < 1:
+        raise ValueError(
+            f"`a` must hold r >= 1 coefficients (r the relative degree), got shape {a.shape}."
+        )
+    if b.shape != ():
+        raise ValueError(f"`b` must be a scalar, got shape {b.shape}.")
+    if not isinstance(b, jax.core.Tracer) and not bool(b != 0):
+        raise ValueError(f"`b` must be nonzero (the input gain), got {float(b)}.")
 
 
 class DesignModel(eqx.Module):
@@ -44,14 +64,7 @@ class DesignModel(eqx.Module):
         self.h0 = _vec(h0)
         self.a = _vec(a)
         self.b = jnp.asarray(b, dtype=float)
-        q = self.F0.shape[0]
-        for name, v in (("g0", self.g0), ("h0", self.h0)):
-            if v.shape != (q,):
-                raise ValueError(f"`{name}` must have shape ({q},) to match F0, got {v.shape}.")
-        if self.F0.shape != (q, q):
-            raise ValueError(f"`F0` must be square, got shape {self.F0.shape}.")
-        if self.b.shape != ():
-            raise ValueError(f"`b` must be a scalar, got shape {self.b.shape}.")
+        check_normal_form(self.F0, self.g0, self.h0, self.a, self.b)
 
     @property
     def relative_degree(self) -> int:

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
 
+from ._design import check_normal_form
 from ._fields import numeric, stack_scalars
 
 
@@ -124,7 +125,9 @@ class LinearNormalFormPlant(AbstractPlant):
     appended with ``F_extra`` (unmodelled ``z2``, driven by ``xi_1`` through
     ``g_extra`` and fed back into ``h`` through ``h_extra``). The fields
     ``relative_degree`` (``r``, the length of ``a``) and ``order`` (``r`` plus the
-    lengths of ``g0`` and ``g_extra``) follow from the arguments.
+    sizes of ``F0`` and ``F_extra``) follow from the arguments. Whether the extra modes
+    are stable is not checked: the method assumes it, and an unstable one is a way to
+    see the loop fail.
 
     Parameters
     ----------
@@ -176,6 +179,17 @@ class LinearNormalFormPlant(AbstractPlant):
         self.h_extra = (
             jnp.zeros(ne) if h_extra is None else jnp.atleast_1d(jnp.asarray(h_extra, dtype=float))
         )
+        check_normal_form(self.F0, self.g0, self.h0, self.a, self.b)
+        if F_extra is None and (g_extra is not None or h_extra is not None):
+            which = "g_extra" if g_extra is not None else "h_extra"
+            raise ValueError(f"`{which}` needs `F_extra`, the extra modes it couples to.")
+        if self.F_extra.shape != (ne, ne):
+            raise ValueError(f"`F_extra` must be square, got shape {self.F_extra.shape}.")
+        for name, v in (("g_extra", self.g_extra), ("h_extra", self.h_extra)):
+            if v.shape != (ne,):
+                raise ValueError(
+                    f"`{name}` must have shape ({ne},) to match F_extra, got {v.shape}."
+                )
         self.relative_degree = int(self.a.shape[0])
         self.order = int(self.a.shape[0] + self.F0.shape[0] + ne)
 

@@ -615,6 +615,25 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
      "adaptive"),
     ("saved-too-many", lambda: nj.run(_R(_SC, simulation=nj.SimulationConfig(t1=1e6))),
      nj.ScenarioError, "simulation.save_every"),
+    # found by a review in session 24: broadcast, dropped or an error from inside JAX
+    ("lnfp-g0-short", lambda: nj.LinearNormalFormPlant(np.eye(2), [1.0], [0.0, 1.0], [-1.0], 1.0),
+     ValueError, "g0"),
+    ("lnfp-h0-short", lambda: nj.LinearNormalFormPlant(np.eye(2), [0.0, 1.0], [1.0], [-1.0], 1.0),
+     ValueError, "h0"),
+    ("lnfp-F0-not-square", lambda: nj.LinearNormalFormPlant([[1.0, 2.0]], [1.0], [1.0], [-1.0], 1.0),
+     ValueError, "F0"),
+    ("lnfp-a-empty", lambda: nj.LinearNormalFormPlant(1.0, 1.0, -2.0, [], 1.0), ValueError, "a"),
+    ("lnfp-b-vector", lambda: nj.LinearNormalFormPlant(1.0, 1.0, -2.0, [-2.0], [1.0, 2.0]),
+     ValueError, "b"),
+    ("lnfp-b-zero", lambda: nj.LinearNormalFormPlant(1.0, 1.0, -2.0, [-2.0], 0.0), ValueError, "b"),
+    ("lnfp-g-extra-alone", lambda: nj.LinearNormalFormPlant(1.0, 1.0, -2.0, [-2.0], 1.0, g_extra=[5.0]),
+     ValueError, "g_extra"),
+    ("lnfp-F-extra-not-square", lambda: nj.LinearNormalFormPlant(
+        1.0, 1.0, -2.0, [-2.0], 1.0, F_extra=[[-1.0, -1.0]], g_extra=[1.0], h_extra=[1.0]),
+     ValueError, "F_extra"),
+    ("lnfp-g-extra-short", lambda: nj.LinearNormalFormPlant(
+        1.0, 1.0, -2.0, [-2.0], 1.0, F_extra=-np.eye(2), g_extra=[1.0], h_extra=[1.0, 1.0]),
+     ValueError, "g_extra"),
     ("sample-period-0", lambda: nj.Scenario(sample_period=0), nj.ScenarioError,
      "simulation.sample_period"),
     ("sample-period-array", lambda: nj.Scenario(sample_period=jax.numpy.asarray(0.01)),
@@ -655,8 +674,9 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
      "fault.coefficient"),
     ("model-relative-degree", lambda: nj.run(_R(_SC, model=nj.DesignModel(
         F0=[[1.0]], g0=[1.0], h0=[-1.0], a=[-1.0, -2.0], b=1.0))), nj.ScenarioError, "model.a"),
+    # since session 24 DesignModel itself refuses it (before: nj.run, keyed model.b)
     ("model-b-0", lambda: nj.run(_R(_SC, model=_R(_SC.model, b=jax.numpy.asarray(0.0)))),
-     nj.ScenarioError, "model.b"),
+     ValueError, "b"),
     ("design-of-another", lambda: nj.build(_SC, design=nj.design_of(nj.nominal_scenario(_SC))),
      nj.ScenarioError, "design"),
     ("observer-speed-vector", lambda: nj.design(model=_SC.model, controller=_SC.controller,

@@ -171,6 +171,19 @@ def test_normal_form_transfer_function(num, den):
     np.testing.assert_allclose(float(dm.b), n[0] / d[0], rtol=1e-12)
 
 
+@pytest.mark.parametrize("eps", [1e-2, 1e-4, 1e-5])
+@pytest.mark.parametrize("r", [1, 2])
+def test_slow_models_keep_their_remainder(eps, r):
+    # zeros at eps, 2 eps; poles at -eps .. -(2 + r) eps: the remainder's coefficients
+    # scale as eps^k. np.polydiv (before session 24) dropped those below 1e-8, so h0
+    # was lost (response off by 120 %) from time constants of 1e4 s on
+    n = np.poly([eps, 2 * eps])
+    d = np.poly(-eps * np.arange(1, 3 + r))
+    dm = nj.design_model_from_transfer_function(n, d)
+    assert dm.relative_degree == r
+    assert_same_response(model_tf(dm, s=eps * S), poly_tf(n, d, s=eps * S))
+
+
 @pytest.mark.parametrize("num,den", SYSTEMS)
 def test_control_objects_match_coefficients(ct, num, den):
     """TransferFunction, a similarity-transformed StateSpace, and to_control agree."""
@@ -289,6 +302,10 @@ def test_wrong_types(ct):
         nj.controller_from_control(-1.0)
     with pytest.raises(TypeError, match="`obj`"):
         nj.to_control(nj.CDC2002Plant())
+    with pytest.raises(TypeError, match="`plant` must be an nmp_jax.AbstractPlant"):
+        nj.design_from_control(
+            ct.tf([1.0, -1.0], [1.0, 1.0, 0.0]), ct.tf([1.0], [1.0, 1.0]), plant="CDC2002"
+        )
 
 
 def test_coefficient_errors():
@@ -310,6 +327,10 @@ def test_coefficient_errors():
     nj.design_model_from_transfer_function([1.0, 2.0 + 1e-3], [1.0, 5.0, 6.0])
     with pytest.raises(ValueError, match="cancellation"):
         nj.design_model_from_transfer_function([1.0, 2.0 + 1e-3], [1.0, 5.0, 6.0], cancel_tol=1e-2)
+    # a NaN or negative tolerance switched the test off: (s + 1) / ((s + 1) (s + 2)) ran
+    for tol in (np.nan, -1.0, np.inf):
+        with pytest.raises(ValueError, match="`cancel_tol` must be a finite number >= 0"):
+            nj.design_model_from_transfer_function([1.0, 1.0], [1.0, 3.0, 2.0], cancel_tol=tol)
 
 
 # -- python-control stays optional ------------------------------------------------------
