@@ -23,6 +23,10 @@ class AbstractPlant(eqx.Module):
     Subclasses give :meth:`internal` (``f``) and :meth:`h`; the chain of integrators
     and the output are fixed by the normal form. The first ``m - r`` entries of ``z0``
     are the modelled internal states ``z1`` of Assumption 1, the rest are ``z2``.
+    ``z1`` must be in the design model's own coordinates (for
+    ``design_from_control``'s models, the companion form, ``g0 = e_q``): the modelling
+    errors ``Delta1`` and ``Delta2`` are defined against them, so the same plant written
+    with ``z1`` scaled reports nonzero errors, though its transfer function is the same.
 
     Parameters
     ----------
