@@ -591,6 +591,12 @@ def assemble(
             plant
         ):
             raise ValueError("`disturbance.fault_plant` must have the same structure as `plant`.")
+        leaves = [jax.tree_util.tree_leaves(p) for p in (disturbance.fault_plant, plant)]
+        if any(jnp.shape(a) != jnp.shape(b) for a, b in zip(*leaves, strict=True)):
+            raise ValueError(
+                "`disturbance.fault_plant` must have the same leaf shapes as `plant` (a "
+                "fault changes numbers, not sizes)."
+            )
     if design is None:
         design = _make_design(
             model=model,

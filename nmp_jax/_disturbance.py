@@ -6,15 +6,21 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, PRNGKeyArray
 
 from ._command import after
-from ._fields import numeric
+from ._fields import numeric, one_line, optional_numeric
 from ._plant import AbstractPlant
 
 
 class Disturbance(eqx.Module):
     """What the world adds to the nominal loop. All off by default.
+
+    The switch times ``input_step_time`` and ``fault_time`` are read only through a
+    comparison, so their derivative is 0 almost everywhere (``nj.tune`` refuses them).
+    Concrete values are checked when the module is made (a ``ValueError`` naming the
+    field); traced ones are not.
 
     Parameters
     ----------
@@ -34,11 +40,11 @@ class Disturbance(eqx.Module):
     saturation
         Actuator limit: the plant receives ``clip(u, -saturation, saturation)``.
     fault_plant, fault_time
-        From ``fault_time`` on, the plant is ``fault_plant`` (same structure, other
-        numbers), e.g. a step change of one coefficient.
+        From ``fault_time`` on, the plant is ``fault_plant`` (same structure and leaf
+        shapes, other numbers), e.g. a step change of one coefficient.
     """
 
-    noise_std: Array | None = None
+    noise_std: Array | None = optional_numeric()
     noise_key: PRNGKeyArray = eqx.field(default_factory=lambda: jax.random.PRNGKey(0))
     input_constant: Array = numeric(0.0)
     input_step: Array = numeric(0.0)
@@ -46,6 +52,24 @@ class Disturbance(eqx.Module):
     saturation: Array = numeric(float("inf"))
     fault_plant: AbstractPlant | None = None
     fault_time: Array = numeric(float("inf"))
+
+    def __check_init__(self):
+        # concrete values only: traced ones (vmap, grad) are the caller's to check
+        checks = (
+            ("noise_std", lambda v: np.isfinite(v) & (v >= 0), "must be finite and >= 0"),
+            ("input_constant", np.isfinite, "must be finite"),
+            ("input_step", np.isfinite, "must be finite"),
+            ("input_step_time", lambda v: ~np.isnan(v), "must be a time (inf: never), not NaN"),
+            ("saturation", lambda v: v > 0, "must be > 0 (inf: none)"),
+            ("fault_time", lambda v: ~np.isnan(v), "must be a time (inf: never), not NaN"),
+        )
+        for name, test, what in checks:
+            v = getattr(self, name)
+            if v is None or isinstance(v, jax.core.Tracer):
+                continue
+            a = np.asarray(v, dtype=float)
+            if not np.all(test(a)):
+                raise ValueError(f"`{name}` {what}, got {one_line(a.tolist())}.")
 
     def noise(self, k: Array, dtype) -> Array:
         """The measurement noise held over sample interval ``k``."""

@@ -52,6 +52,14 @@ def numeric(default=None, **kwargs):
     return eqx.field(default=default, converter=_to_float_array, **kwargs)
 
 
+def optional_numeric(**kwargs):
+    """A :func:`numeric` field that may be ``None`` (its default): a setting that is
+    off unless given. A number given is lifted to an array as in :func:`numeric`, so
+    that it is traced, not a static constant (which would compile anew per value and
+    could not be swept)."""
+    return eqx.field(default=None, converter=_to_float_array, **kwargs)
+
+
 def stack_scalars(*xs: Array) -> Array:
     """``jnp.stack(xs)`` of scalars, as a concatenation of 1-vectors. Under ``vmap`` a
     stack lowers to a transpose of ``(len(xs), batch)``, which XLA:CPU fuses into its

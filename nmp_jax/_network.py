@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, PRNGKeyArray
 
-from ._fields import numeric
+from ._fields import numeric, static_problem
 
 
 def eta_length(window: int, relative_degree: int) -> int:
@@ -42,6 +42,11 @@ class AdaptiveElement(eqx.Module):
     F: Array = numeric(10.0)
     G: Array = numeric(10.0)
     k: Array = numeric(0.1)
+
+    def __check_init__(self):
+        # hidden = 0 ran as a network of the bias weight alone
+        if problem := static_problem(self.hidden, "integer"):
+            raise ValueError(f"`hidden` {problem}.")
 
     def _squash(self, v: Array) -> tuple[Array, Array]:
         s = jax.nn.sigmoid(self.slope * v)

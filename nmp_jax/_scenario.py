@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,14 @@ from ._command import COMMAND_KINDS, Command
 from ._compensator import Compensator, design_compensator
 from ._design import DesignModel, LinearController, reference_model
 from ._disturbance import Disturbance
-from ._fields import numeric, one_line, require_instance, static_problem, strongly_typed
+from ._fields import (
+    numeric,
+    one_line,
+    optional_numeric,
+    require_instance,
+    static_problem,
+    strongly_typed,
+)
 from ._linear import eigenvalues
 from ._network import AdaptiveElement, eta_length, initial_weights
 from ._observer import OBSERVER_VARIANTS
@@ -176,7 +183,7 @@ class DisturbanceConfig(eqx.Module):
         The actuator limit (``inf``: none).
     """
 
-    noise_std: Array | None = None
+    noise_std: Array | None = optional_numeric()
     noise_seed: Array = eqx.field(default=0, converter=_int_array)
     input_constant: Array = numeric(0.0)
     input_step: Array = numeric(0.0)
@@ -190,7 +197,8 @@ class FaultConfig(eqx.Module):
     Parameters
     ----------
     coefficient
-        The name of a plant coefficient (a field of :class:`CDC2002Plant`), or ``None``.
+        The name of a scalar coefficient of the plant (a numeric field, such as those
+        of :class:`CDC2002Plant`), or ``None``.
     value
         Its value from ``time`` on.
     time
@@ -608,7 +616,8 @@ def _typed(key: str, kind: str, v: Any) -> Any:
     if kind == _FLOAT:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             raise ScenarioError(key, f"must be a number, got {v!r}")
-        if not math.isfinite(v):
+        # a divergence bound of inf: only a non-finite state is a divergence
+        if not math.isfinite(v) and not (key == "simulation.divergence_bound" and v > 0):
             raise ScenarioError(key, f"must be finite, got {v!r}")
         return float(v)
     ndim = 2 if kind == _MATRIX else 1
@@ -690,9 +699,12 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
                 raise ScenarioError(f"{section}.{k}", f"{bad[1]}, got {bad[0]}")
 
     # -- simulation
-    for k in ("t1", "sample_period", "rtol", "atol", "divergence_bound"):
+    for k in ("t1", "sample_period", "divergence_bound"):
         if k in sim:
             _require(f"simulation.{k}", sim[k] > 0, f"must be > 0, got {sim[k]}")
+    for k in ("rtol", "atol"):  # 0 as in Python: a purely absolute or relative test
+        if k in sim:
+            _require(f"simulation.{k}", sim[k] >= 0, f"must be >= 0, got {sim[k]}")
     for k in ("substeps", "max_steps", "save_every"):
         if k in sim:
             _require(f"simulation.{k}", sim[k] >= 1, f"must be >= 1, got {sim[k]}")
@@ -877,6 +889,39 @@ def unused_because(
     return None
 
 
+def switched_off_because(
+    scenario: Scenario, path: str, *, varied: Collection[str] = ()
+) -> str | None:
+    """Why the numeric setting ``path`` cannot change a run of ``scenario``, since what
+    would make it act is off or comes after the horizon ``t1``; or ``None``.
+    ``varied``: the settings varied beside it (a sweep's), so that a switch time among
+    them may bring it in."""
+    t1 = scenario.simulation.t1
+
+    def after_horizon(t: Any) -> bool:  # a traced time may come before t1
+        return not isinstance(t, jax.core.Tracer) and bool(np.all(np.asarray(t) > t1))
+
+    f, d = scenario.fault, scenario.disturbance
+    if path.startswith("fault.") and f.coefficient is None:
+        return "the scenario has no fault (fault.coefficient is unset)"
+    if path == "fault.value" and "fault.time" not in varied and after_horizon(f.time):
+        return (
+            f"fault.time = {float(f.time)} is after the horizon t1 = {t1}, so the fault never comes"
+        )
+    if (
+        path == "disturbance.input_step"
+        and "disturbance.input_step_time" not in varied
+        and after_horizon(d.input_step_time)
+    ):
+        return (
+            f"disturbance.input_step_time = {float(d.input_step_time)} is after the horizon "
+            f"t1 = {t1}, so the step never comes"
+        )
+    if path == "command.period" and scenario.command.kind == "step":
+        return "a step command has no period"
+    return None
+
+
 def check_concrete(scenario: Scenario, *, network_enabled: bool | None = None) -> None:
     """Raise :class:`ScenarioError` naming the setting for what the loader refuses in a
     scenario made in Python: a number that is NaN, infinite (but for
@@ -1001,6 +1046,14 @@ def check_concrete(scenario: Scenario, *, network_enabled: bool | None = None) -
             "fault.coefficient",
             coefficient in coefficients,
             f"must be one of the plant coefficients {coefficients}, got {coefficient!r}",
+        )
+        # `value` is one number: on an array it would set every entry (a matrix of
+        # -1s for one entry's fault) and on an empty one nothing
+        shape = np.shape(getattr(plant, coefficient))
+        _require(
+            "fault.coefficient",
+            shape == (),
+            f"a fault sets one number, but {coefficient} is an array of shape {shape}",
         )
 
 
@@ -1254,7 +1307,8 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, dict[str, Any]]:
     for k in ("lqr_Q", "A", "B", "c", "d"):
         if getattr(s.compensator, k) is not None:
             out["compensator"][k] = num(getattr(s.compensator, k))
-    return {section: _drop_infinite(table) for section, table in out.items()}
+    # but for the divergence bound, whose default is finite
+    return {s: table if s == "simulation" else _drop_infinite(table) for s, table in out.items()}
 
 
 def _drop_infinite(table: dict[str, Any]) -> dict[str, Any]:

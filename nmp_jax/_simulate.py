@@ -15,8 +15,10 @@ Semantics (fixed; see README "Semantics"):
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
+import math
 
 import diffrax
 import equinox as eqx
@@ -58,7 +60,8 @@ class Status(enum.IntEnum):
 
 #: limits of :class:`SimulationConfig`
 MAX_SUBSTEPS = 1000
-MAX_SAMPLES = 2**31 - 1
+#: the most sample periods ``K = t1 / Ts``: the K + 1 samples are counted in int32
+MAX_SAMPLES = 2**31 - 2
 #: the most steps an adaptive interval may take: a 64-bit count (and at most
 #: 2**31 - 1 without jax_enable_x64, checked by `simulate`, as diffrax counts in JAX's
 #: default integer)
@@ -85,7 +88,8 @@ class SimulationConfig(eqx.Module):
     solver
         A name from :data:`nmp_jax.SOLVERS` (default ``"rk4"``).
     substeps
-        Solver steps per sample period (the step is ``Ts / substeps``).
+        Solver steps per sample period (the step is ``Ts / substeps``; with
+        ``adaptive``, the first step tried in each interval).
     adaptive
         Use an adaptive step (PID controller) inside each sample interval.
     rtol, atol
@@ -288,7 +292,9 @@ class Result(eqx.Module):
         The controller's output, the plant's input (disturbed, saturated), the network's
         and the compensator's outputs.
     delta1, delta2
-        The modelling errors (11) and (9) of the plant in force.
+        The modelling errors (11) and (9) of the plant in force, at the input it gets
+        (``u_plant``): an input disturbance or saturation is not part of ``delta1``, so
+        under an input step ``u_nn`` learns ``delta1`` plus the step.
     E, E_hat
         The true error (18) and the observer's estimate (21).
     norm_M, norm_N
@@ -342,12 +348,16 @@ class Result(eqx.Module):
         return self.status == Status.FINISHED
 
     def to_numpy(self) -> dict[str, np.ndarray]:
-        """All arrays by name, and ``status`` by its name (as ``traj.npz`` stores it)."""
+        """All arrays by name, ``status`` by its name, and the running metrics as
+        ``metrics.count``, ``metrics.sum_e2``, ... (every sample, whatever
+        ``save_every``), as ``traj.npz`` stores them."""
         out = {name: np.asarray(getattr(self, name)) for name in self.ARRAYS}
         out["M_final"] = np.asarray(self.M_final)
         out["N_final"] = np.asarray(self.N_final)
         out["t_diverged"] = np.asarray(self.t_diverged)
         out["status"] = np.asarray(self.status_name)
+        for f in dataclasses.fields(self.metrics):
+            out[f"metrics.{f.name}"] = np.asarray(getattr(self.metrics, f.name))
         return out
 
 
@@ -456,8 +466,12 @@ def _where(c: Array, a, b):
 
 
 def _within(x, bound: float) -> Array:
-    """Every entry of every leaf of ``x`` within ``[-bound, bound]`` (NaN is not)."""
-    leaves = [jnp.all(jnp.abs(a) <= bound) for a in jax.tree_util.tree_leaves(x) if a.size]
+    """Every entry of every leaf of ``x`` within ``[-bound, bound]`` and finite (NaN is
+    not within; with ``bound = inf``, infinities are not either)."""
+    if math.isinf(bound):  # |inf| <= inf holds
+        leaves = [jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(x) if a.size]
+    else:
+        leaves = [jnp.all(jnp.abs(a) <= bound) for a in jax.tree_util.tree_leaves(x) if a.size]
     return functools.reduce(jnp.logical_and, leaves)
 
 

@@ -140,9 +140,9 @@ def make_solver(
 ) -> diffrax.AbstractSolver:
     """The solver called ``name`` (one of :data:`SOLVERS`).
 
-    Implicit solvers get a ``VeryChord`` root finder with the given tolerances (on
-    fixed steps there is no step-size controller to lend its tolerances). Below float64
-    they get optimistix's ``Chord`` instead, with the tolerances at least 100 ulps:
+    Implicit solvers get a ``VeryChord`` root finder with the given tolerances, but at
+    least 100 ulps of the dtype (on fixed steps there is no step-size controller to lend
+    its tolerances). Below float64 they get optimistix's ``Chord`` instead:
     ``VeryChord``'s rate test judges the iteration diverged once its corrections reach
     float32 roundoff, so fixed-step Kvaerno runs failed within their first steps
     (measured in session 23, with tolerances floored or not).
@@ -162,11 +162,14 @@ def make_solver(
         return _EXPLICIT[name]()
     if name not in _IMPLICIT:
         raise ValueError(f"unknown `solver` {name!r}; choose one of {SOLVERS}.")
+    # tolerances below 100 ulps ask for convergence past roundoff, which VeryChord's
+    # rate test then judges divergence (float64 at rtol 1e-12, atol 1e-14 failed
+    # within 0.22 s of the benign example, and finished at 2.2e-14)
+    floor = 100 * float(jnp.finfo(jnp.float64 if dtype is None else dtype).eps)
+    rtol, atol = max(root_rtol, floor), max(root_atol, floor)
     if dtype is None or jnp.finfo(dtype).bits >= 64:
-        return _IMPLICIT[name](root_finder=diffrax.VeryChord(rtol=root_rtol, atol=root_atol))
-    floor = 100 * float(jnp.finfo(dtype).eps)
-    chord = optx.Chord(rtol=max(root_rtol, floor), atol=max(root_atol, floor))
-    return _IMPLICIT[name](root_finder=chord)
+        return _IMPLICIT[name](root_finder=diffrax.VeryChord(rtol=rtol, atol=atol))
+    return _IMPLICIT[name](root_finder=optx.Chord(rtol=rtol, atol=atol))
 
 
 def solver_order(name: str) -> int:

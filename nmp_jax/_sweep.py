@@ -45,6 +45,7 @@ from ._scenario import (
     require_int,
     require_seed,
     scenario_to_toml,
+    switched_off_because,
     touches_design,
 )
 from ._simulate import SimulationConfig, Status, simulate
@@ -400,6 +401,7 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
             grids.append((path, tuple(float(v) for v in p.values)))
         else:
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
+    draws, grids = _drop_what_cannot_vary(scenario, draws, grids)
     for path, p in draws:
         nominal = _get(scenario, path)
         _check_draw_shapes(f"perturbation {p.path!r}", path, p, np.shape(nominal))
@@ -419,6 +421,13 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
                     )
         if path in BOUNDS:  # all scalars
             _check_reach(f"perturbation {p.path!r}", path, _reach(p, _get(scenario, path)))
+    # a value given twice ran twice, and the grid's maps then could not place it
+    for key, values in [(g, v) for g, v in grids] + [(p.path, p.values) for p in structural]:
+        seen = [v for i, v in enumerate(values) if v in values[:i]]
+        if seen:
+            raise ScenarioError(
+                f"perturbation {key!r}.values", f"gives {seen[0]!r} twice; give each value once"
+            )
     for path, grid in grids:
         if jnp.issubdtype(jnp.result_type(_get(scenario, path)), jnp.integer):
             bad = [v for v in grid if v != round(v)]
@@ -438,6 +447,51 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
     variants = tuple(tuple(c) for c in combos) or ((),)
     shapes = tuple(tuple(np.shape(_get(scenario, path))) for path, _ in draws)
     return SweepPlan(tuple(draws), tuple(grids), variants, n, shapes)
+
+
+def _not_a_number_about(scenario: Scenario, path: str, p: Perturbation) -> str | None:
+    """Why a draw ``p`` about the nominal value of ``path`` is not a number (a relative
+    draw, or a normal one without ``mean``, of an infinite setting), or ``None``."""
+    nominal = _get(scenario, path)
+    about_nominal = p.relative is not None or (p.kind == "normal" and p.mean is None)
+    if not about_nominal or isinstance(nominal, jax.core.Tracer):
+        return None
+    if np.all(np.isfinite(np.asarray(nominal))):
+        return None
+    return (
+        f"{path} is {one_line(np.asarray(nominal).tolist())} in the scenario, and a draw "
+        "about a value that is not finite is not a number: give low and high"
+        + (" (or mean and std)" if p.kind == "normal" else "")
+    )
+
+
+def _drop_what_cannot_vary(scenario: Scenario, draws: list, grids: list) -> tuple[list, list]:
+    """The draws and grids, less the settings whose runs could not differ: a draw about
+    an infinite value (all NaN or inf) or a setting that is switched off
+    (:func:`~nmp_jax._scenario.switched_off_because`). A setting named is an error
+    naming the perturbation; a wildcard (``disturbance.*``) leaves it out, and one that
+    leaves out everything is an error."""
+    named = {}
+    for path, p in draws:
+        if reason := _not_a_number_about(scenario, path, p):
+            named[(path, p.path)] = reason
+    varied = {d for d, p in draws if (d, p.path) not in named} | {g for g, _ in grids}
+    for path, key in [(d, p.path) for d, p in draws] + [(g, g) for g, _ in grids]:
+        if (path, key) not in named and (
+            reason := switched_off_because(scenario, path, varied=varied)
+        ):
+            named[(path, key)] = f"{path} has no effect: {reason}"
+    for (_, key), reason in named.items():
+        if not key.endswith(".*"):
+            raise ScenarioError(f"perturbation {key!r}", reason)
+    kept = [(d, p) for d, p in draws if (d, p.path) not in named]
+    for key in {p.path for _, p in draws if p.path.endswith(".*")}:
+        if not any(p.path == key for _, p in kept):
+            reasons = "; ".join(r for (_, k), r in named.items() if k == key)
+            raise ScenarioError(
+                f"perturbation {key!r}", f"matches no setting it can vary ({reasons})"
+            )
+    return kept, grids
 
 
 def _check_draw_shapes(key: str, path: str, p: Perturbation, shape: tuple[int, ...]) -> None:
@@ -944,6 +998,8 @@ def _gather(tree: dict[str, jax.Array]) -> dict[str, np.ndarray]:
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float] | None:
     """95 % Wilson score interval of a binomial proportion (``None`` if ``n = 0``)."""
+    if not 0 <= successes <= n:
+        raise ValueError(f"`successes` must lie in [0, n] = [0, {n}], got {successes}.")
     if n == 0:
         return None
     p = successes / n
@@ -961,57 +1017,84 @@ def _quantiles(x: np.ndarray) -> dict[str, float | None]:
     return {f"q{q:02d}": float(np.percentile(x, q)) for q in qs}
 
 
+def _loop_summary(runs: dict[str, np.ndarray], loop: str, mask: np.ndarray, ci: bool = True):
+    """Counts by status, the bounded rate (with its Wilson interval, if ``ci``) and the
+    quantiles of the RMS error and ``max |u|`` of the bounded runs, over ``mask``."""
+    status = runs[f"{loop}_status"][mask]
+    bounded = status == Status.FINISHED
+    nb, N = int(bounded.sum()), int(mask.sum())
+    interval = wilson_interval(nb, N) if ci else None
+    return {
+        "runs": N,
+        "bounded": nb,
+        "diverged": int((status == Status.DIVERGED).sum()),
+        "solver_failure": int((status == Status.SOLVER_FAILURE).sum()),
+        "design_failed": int((status == Status.DESIGN_FAILED).sum()),
+        "bounded_rate": nb / N if N else None,
+        "bounded_rate_ci95": list(interval) if interval else None,
+        "rms_error": _quantiles(np.where(bounded, runs[f"{loop}_rms_error"][mask], np.nan)),
+        "max_u": _quantiles(np.where(bounded, runs[f"{loop}_max_u"][mask], np.nan)),
+    }
+
+
+def _paired_summary(runs: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, Any]:
+    """The NN loop against its nominal twin (the same draw), over ``mask``."""
+    nn_ok = runs["nn_status"][mask] == Status.FINISHED
+    nom_ok = runs["nominal_status"][mask] == Status.FINISHED
+    both = nn_ok & nom_ok
+    rn, rm = runs["nn_rms_error"][mask][both], runs["nominal_rms_error"][mask][both]
+    rel = (rm - rn) / np.where(rm > 0, rm, np.nan)
+    return {
+        "both_bounded": int(both.sum()),
+        "nn_better_fraction": float(np.mean(rn < rm)) if both.any() else None,
+        "relative_rms_improvement": _quantiles(rel),
+        "nn_only_bounded": int((nn_ok & ~nom_ok).sum()),
+        "nominal_only_bounded": int((~nn_ok & nom_ok).sum()),
+    }
+
+
+#: how many diverged runs ``summary.json`` lists per loop (the counts are all of them)
+LISTED_DIVERGED = 20
+
+
 def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -> dict[str, Any]:
     """The sweep's summary (``summary.json``): bounded rates with 95 % Wilson intervals,
-    RMS-error quantiles, the paired improvement, the worst cases and the diverged runs
-    (each by its draw index ``"run"``, as in ``runs["index"]``, and its ``"variant"``
-    where there are several). Every statistic is taken over finite values only; an
-    empty set gives ``null``."""
+    RMS-error quantiles, the paired improvement, the worst cases and the first
+    :data:`LISTED_DIVERGED` diverged runs of each loop (each by its draw index
+    ``"run"``, as in ``runs["index"]``, and its ``"variant"`` where there are several).
+    Every statistic is taken over finite values only; an empty set gives ``null``.
+
+    Structural variants rerun the same draws, and the nominal loop (the controller
+    alone) is the same in each of them, so ``"nominal"`` and its diverged runs are over
+    one variant's runs. ``"nn"`` and ``"paired"`` pool the variants, with no interval
+    for the pooled rate (its runs are not independent draws); ``"per_variant"`` has
+    each variant's own, with its interval."""
     names = plan.param_names
-    out: dict[str, Any] = {"total_runs": int(runs["index"].shape[0]), "parameters": list(names)}
-    if len(plan.variants) > 1:
+    N = int(runs["index"].shape[0])
+    out: dict[str, Any] = {"total_runs": N, "parameters": list(names)}
+    several = len(plan.variants) > 1
+    everything = np.ones(N, bool)
+    of_variant = [runs["variant"] == j for j in range(len(plan.variants))] if several else []
+    if several:
         out["variants"] = [dict(var) for var in plan.variants]
 
     def params_of(i):
         return {n: float(runs["params"][i, j]) for j, n in enumerate(names)} | (
-            {"variant": int(runs["variant"][i])} if len(plan.variants) > 1 else {}
+            {"variant": int(runs["variant"][i])} if several else {}
         )
 
-    N = out["total_runs"]
-    for loop in ("nn", "nominal"):
-        status = runs[f"{loop}_status"]
-        bounded = status == Status.FINISHED
-        nb = int(bounded.sum())
-        rms = np.where(bounded, runs[f"{loop}_rms_error"], np.nan)
-        ci = wilson_interval(nb, N)
-        out[loop] = {
-            "bounded": nb,
-            "diverged": int((status == Status.DIVERGED).sum()),
-            "solver_failure": int((status == Status.SOLVER_FAILURE).sum()),
-            "design_failed": int((status == Status.DESIGN_FAILED).sum()),
-            "bounded_rate": nb / N if N else None,
-            "bounded_rate_ci95": list(ci) if ci else None,
-            "rms_error": _quantiles(rms),
-            "max_u": _quantiles(np.where(bounded, runs[f"{loop}_max_u"], np.nan)),
-        }
-    both = (runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)
-    rn, rm = runs["nn_rms_error"][both], runs["nominal_rms_error"][both]
-    rel = (rm - rn) / np.where(rm > 0, rm, np.nan)
-    out["paired"] = {
-        "both_bounded": int(both.sum()),
-        "nn_better_fraction": float(np.mean(rn < rm)) if both.any() else None,
-        "relative_rms_improvement": _quantiles(rel),
-        "nn_only_bounded": int(
-            (
-                (runs["nn_status"] == Status.FINISHED) & (runs["nominal_status"] != Status.FINISHED)
-            ).sum()
-        ),
-        "nominal_only_bounded": int(
-            (
-                (runs["nn_status"] != Status.FINISHED) & (runs["nominal_status"] == Status.FINISHED)
-            ).sum()
-        ),
-    }
+    # every STRUCTURAL setting is the adaptive loop's: the nominal loop (the controller
+    # alone, nominal_scenario) is the same run in each variant (tested)
+    scope = {"nn": everything, "nominal": of_variant[0] if several else everything}
+    out["nn"] = _loop_summary(runs, "nn", everything, ci=not several)
+    out["nominal"] = _loop_summary(runs, "nominal", scope["nominal"])
+    out["paired"] = _paired_summary(runs, everything)
+    if several:
+        out["per_variant"] = [
+            {"variant": dict(var), "nn": _loop_summary(runs, "nn", m),
+             "paired": _paired_summary(runs, m)}
+            for var, m in zip(plan.variants, of_variant, strict=True)
+        ]  # fmt: skip
     rms_nn = np.where(runs["nn_status"] == Status.FINISHED, runs["nn_rms_error"], -np.inf)
     order = np.argsort(-rms_nn)[:worst]
     out["worst_bounded_nn"] = [
@@ -1020,11 +1103,11 @@ def summarize(runs: dict[str, np.ndarray], plan: SweepPlan, *, worst: int = 5) -
         if np.isfinite(rms_nn[i])
     ]
     for loop in ("nn", "nominal"):
-        dead = np.flatnonzero(runs[f"{loop}_status"] != Status.FINISHED)
+        dead = np.flatnonzero((runs[f"{loop}_status"] != Status.FINISHED) & scope[loop])
         out[f"{loop}_diverged_runs"] = [
             {"run": int(runs["index"][i]), "status": Status(int(runs[f"{loop}_status"][i])).label,
              "t_diverged": finite_or_none(runs[f"{loop}_t_diverged"][i]), **params_of(i)}
-            for i in dead[:20]
+            for i in dead[:LISTED_DIVERGED]
         ]  # fmt: skip
     # what summary.json holds, in memory too (a non-finite number is None)
     return finite_or_none(out)

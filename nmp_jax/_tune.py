@@ -41,6 +41,7 @@ from ._scenario import (
     raise_failed_checks,
     require_int,
     require_seed,
+    switched_off_because,
     touches_design,
     unused_because,
 )
@@ -155,7 +156,8 @@ ALIASES = {
 # positive by construction: tuned as log(value)
 POSITIVE = {
     "network.F", "network.G", "network.k", "network.slope", "network.init_scale",
-    "observer.speed", "compensator.lqr_R", "compensator.ltr_q",
+    "observer.speed", "compensator.lqr_R", "compensator.ltr_q", "command.period",
+    "disturbance.noise_std", "disturbance.saturation",
 }  # fmt: skip
 # positive definite matrices: tuned through a Cholesky factor
 PD_MATRICES = {"Q", "compensator.lqr_Q"}
@@ -214,14 +216,8 @@ def _inactive(scenario: Scenario, path: str) -> str | None:
     """Why the numeric setting ``path`` has an exactly zero gradient, or ``None``."""
     if not bool(jnp.all(jnp.isfinite(jnp.asarray(_get(scenario, path))))):
         return "it is not finite (inf switches the setting off)"
-    if path.startswith("fault.") and scenario.fault.coefficient is None:
-        return "the scenario has no fault (fault.coefficient is unset)"
-    if path == "disturbance.input_step" and not bool(
-        jnp.isfinite(scenario.disturbance.input_step_time)
-    ):
-        return "disturbance.input_step_time is inf, so the step never comes"
-    if path == "command.period" and scenario.command.kind == "step":
-        return "a step command has no period"
+    if reason := switched_off_because(scenario, path):
+        return reason
     if path == "command.period" and scenario.command.kind == "square":
         return "a square wave is piecewise constant in its period (zero gradient almost everywhere)"
     if path in ("fault.time", "disturbance.input_step_time"):
@@ -567,13 +563,7 @@ class Objective(eqx.Module):
     def _check_draws(self):
         # a tuned setting that every run draws afresh has a zero gradient; grids and
         # structural variants would not spread over the batch's indices as in `sweep`
-        for p in self.perturbations:
-            if p.kind in ("grid", "structural"):
-                raise ScenarioError(
-                    f"perturbation {p.path!r}",
-                    f"a tuning batch takes random draws (uniform, normal), not {p.kind}; "
-                    "use nmp-jax sweep for grids and structural variants",
-                )
+        _random_draws_only(self.perturbations, "a tuning batch")
         plan = make_plan(self.scenario, self.perturbations, self.batch)
         std = self.scenario.disturbance.noise_std
         no_noise = std is None or (not isinstance(std, jax.core.Tracer) and not np.any(std))
@@ -913,8 +903,12 @@ def _fingerprint(objective: Objective) -> dict[str, str]:
 
 
 def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, float]:
-    """``|d loss / d theta|`` per parameter (for log-scaled ones: the change of the loss
-    per relative change of the parameter). Ranks what matters most.
+    """``|d loss / d theta|`` per parameter: the Euclidean norm of its ``theta``'s
+    gradient. For a log-scaled parameter that is the change of the loss per relative
+    change of the parameter; for one tuned as it is (``bias``, ``plant.*``), per unit
+    change; for a matrix tuned through its Cholesky factor (``Q``, ``lqr_Q``), the norm
+    over the factor's entries (the diagonal's logs), so not comparable entry for entry
+    with the scalars. Ranks what matters most.
 
     Parameters
     ----------
@@ -925,6 +919,29 @@ def sensitivity(objective: Objective, theta: dict[str, jax.Array]) -> dict[str, 
     """
     _, g = gradient(objective, theta)
     return {k: float(jnp.linalg.norm(v)) for k, v in g.items()}
+
+
+def sensitivity_objective(objective: Objective) -> tuple[Objective, list[str]]:
+    """``objective`` with every short-named parameter (:data:`ALIASES`, but the command
+    amplitude) that has a gradient in it tuned at once, for :func:`sensitivity`, and
+    those names. Left out is what its own checks refuse: a setting the scenario does not
+    use, or one that its batch draws afresh in every run.
+
+    Parameters
+    ----------
+    objective
+        The objective whose loss is differentiated (its batch and weights are kept).
+    """
+    names = []
+    for name in (a for a in ALIASES if a != "amplitude"):
+        try:
+            sc, tun = resolve_tunables(objective.scenario, [name])
+            dataclasses.replace(objective, scenario=sc, tunables=tuple(tun))
+        except ScenarioError:
+            continue
+        names.append(name)
+    sc, tun = resolve_tunables(objective.scenario, names)
+    return dataclasses.replace(objective, scenario=sc, tunables=tuple(tun)), names
 
 
 # -- the optimiser loop -----------------------------------------------------------------
@@ -1290,6 +1307,18 @@ def tune(
 # -- honest evaluation ------------------------------------------------------------------
 
 
+def _random_draws_only(perturbations: Sequence[Perturbation], what: str) -> None:
+    """Refuse grids and structural variants, which a batch of ``n`` draws (indexed
+    ``0 .. n - 1``, paired by index) cannot hold: they multiply the runs."""
+    for p in perturbations:
+        if p.kind in ("grid", "structural"):
+            raise ScenarioError(
+                f"perturbation {p.path!r}",
+                f"{what} takes random draws (uniform, normal), not {p.kind}; "
+                "use nmp-jax sweep for grids and structural variants",
+            )
+
+
 def evaluate_heldout(
     default: Scenario,
     tuned: Scenario,
@@ -1312,7 +1341,8 @@ def evaluate_heldout(
     default, tuned
         The two scenarios compared.
     perturbations
-        What each draw perturbs (as in :func:`sweep`).
+        What each draw perturbs (as in :func:`sweep`, random draws only: a grid or a
+        structural variant is a :class:`ScenarioError`).
     n
         Number of held-out draws.
     key
@@ -1328,8 +1358,10 @@ def evaluate_heldout(
     chunk_size
         Runs per ``vmap`` chunk.
     """
-    from ._sweep import sweep, wilson_interval
+    from ._sweep import perturbation_list, sweep, wilson_interval
 
+    perturbations = perturbation_list(perturbations)
+    _random_draws_only(perturbations, "a held-out evaluation")
     held = set(range(first_index, first_index + n))
     overlap = held & set(int(i) for i in training_indices)
     if overlap:
@@ -1367,11 +1399,14 @@ def evaluate_heldout(
         }
     both = ok["default"] & ok["tuned"]
     rd, rt = res["default"].runs["nn_rms_error"][both], res["tuned"].runs["nn_rms_error"][both]
-    rel = (rd - rt) / rd
+    # relative to the default's error: undefined where it is 0 (left out, as in the
+    # sweep's summary)
+    rel = (rd - rt) / np.where(rd > 0, rd, np.nan)
+    rel = rel[np.isfinite(rel)]
     out["paired"] = {
         "both_bounded": int(both.sum()),
         "tuned_better_fraction": float(np.mean(rt < rd)) if both.any() else None,
-        "relative_rms_improvement_median": float(np.median(rel)) if both.any() else None,
-        "relative_rms_improvement_mean": float(np.mean(rel)) if both.any() else None,
+        "relative_rms_improvement_median": float(np.median(rel)) if rel.size else None,
+        "relative_rms_improvement_mean": float(np.mean(rel)) if rel.size else None,
     }
-    return out
+    return finite_or_none(out)

@@ -11,7 +11,6 @@ the key or path, with exit status 2; an unexpected error is one line with exit s
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -287,18 +286,32 @@ def cmd_sweep(args) -> int:
                 fig.savefig(out / f"{name}{suffix}.png", dpi=120)
                 written.append(f"{name}{suffix}.png")
     s = result.summary
-    for loop in ("nn", "nominal"):
-        ci = s[loop]["bounded_rate_ci95"]
-        failed = s[loop]["design_failed"]
+    # with structural variants: the nominal loop once (it is the same in each), the
+    # adaptive loop per variant
+    blocks = [("nominal", s["nominal"])] + (
+        [(_variant_label(v["variant"]), v["nn"]) for v in s["per_variant"]]
+        if "per_variant" in s
+        else [("nn", s["nn"])]
+    )
+    for label, b in blocks:
+        ci = b["bounded_rate_ci95"]
+        median = b["rms_error"]["q50"]
         print(
-            f"{loop:8s}: bounded {s[loop]['bounded']}/{s['total_runs']} "
-            f"(95% CI {ci[0]:.3f}-{ci[1]:.3f}), median RMS {s[loop]['rms_error']['q50']}"
-            + (f"; {failed} runs' drawn design failed its checks" if failed else "")
-        )
+            f"{label:8s}: bounded {b['bounded']}/{b['runs']}"
+            + (f" (95% CI {ci[0]:.3f}-{ci[1]:.3f})" if ci else "")
+            + (f", median RMS {median:.4g}" if median is not None else ", no run bounded")
+            + (f"; {b['design_failed']} runs' drawn design failed its checks"
+               if b["design_failed"] else "")
+        )  # fmt: skip
     print(
         f"{s['total_runs']} paired runs in {wall:.1f} s; wrote {', '.join(str(out / w) for w in written)}"
     )
     return 0
+
+
+def _variant_label(variant: dict) -> str:
+    """``nn (network.hidden = 4)``: the adaptive loop of one structural variant."""
+    return "nn (" + ", ".join(f"{k} = {v}" for k, v in variant.items()) + ")"
 
 
 def _nominal_summary(results: dict) -> dict:
@@ -328,13 +341,13 @@ def cmd_tune(args) -> int:
     from nmp_jax._scenario import require_int, require_seed
     from nmp_jax._sweep import default_perturbations, load_sweep_file
     from nmp_jax._tune import (
-        ALIASES,
         LossWeights,
         Objective,
         evaluate_heldout,
         initial_theta,
         resolve_tunables,
         sensitivity,
+        sensitivity_objective,
         tune,
         value,
     )
@@ -383,20 +396,14 @@ def cmd_tune(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"params": names}
     if args.sensitivity:
-        candidates = [a for a in ALIASES if a != "amplitude"]
-        ok = []
-        for a in candidates:
-            try:
-                resolve_tunables(tuned_in, [a])
-                ok.append(a)
-            except nj.ScenarioError:
-                pass
-        sc_all, tun_all = resolve_tunables(tuned_in, ok)
-        obj_all = dataclasses.replace(objective, scenario=sc_all, tunables=tuple(tun_all))
+        obj_all, _ = sensitivity_objective(objective)
         report["sensitivity_abs_dloss_dtheta"] = sensitivity(
-            obj_all, initial_theta(sc_all, tun_all)
+            obj_all, initial_theta(obj_all.scenario, obj_all.tunables)
         )
-        print("sensitivity |d loss / d theta| (theta = log of positive gains):")
+        print(
+            "sensitivity |d loss / d theta| (theta: the log of positive gains, bias as it "
+            "is, Q and lqr_Q: the norm over their Cholesky factors):"
+        )
         for k, v in sorted(report["sensitivity_abs_dloss_dtheta"].items(), key=lambda kv: -kv[1]):
             print(f"  {k:22s} {v:.4g}")
     result = tune(

@@ -6,6 +6,7 @@ so importing :mod:`nmp_jax` never needs it.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -212,7 +213,9 @@ def sweep_envelope(
     for loop, label, color in (("nominal", "nominal", "C0"), ("nn", "with NN", "C1")):
         failed = runs[f"{loop}_status"] == Status.DESIGN_FAILED  # not runs of the method
         y = np.where(failed[:, None], np.nan, runs[f"trace_y_{loop}"])
-        with np.errstate(all="ignore"):
+        # after every run's divergence the columns are all NaN: a gap in the band
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # "All-NaN slice"
             lo, med, hi = (np.nanpercentile(y, q, axis=0) for q in (5, 50, 95))
         ax.fill_between(t, lo, hi, color=color, alpha=0.25, lw=0, label=f"{label} 5-95 %")
         ax.plot(t, med, color=color, lw=1.2, label=f"{label} median")
@@ -330,7 +333,7 @@ def sweep_map(
                            vmax=1 if quantity == "bounded_rate" else None,
                            cmap="RdYlGn" if quantity == "bounded_rate" else "viridis_r")  # fmt: skip
         title = f"{label}: {quantity.replace('_', ' ')}"
-        if variant is not None:
+        if variant is not None and loop == "nn":  # the nominal loop is every variant's
             what = plan.variants[variant] if plan is not None else ()
             title += "\n" + (", ".join(f"{k} = {v}" for k, v in what) or f"variant {variant}")
         ax.set_title(title)

@@ -413,6 +413,10 @@ BAD_DICTS = [
     ("t1-not-multiple", {"simulation": {"t1": 0.005}}, "simulation.t1", "whole number"),
     ("t1-huge", {"simulation": {"t1": 1e300}}, "simulation.t1", "32-bit"),
     ("sample-period-tiny", {"simulation": {"sample_period": 1e-308}}, "simulation.t1", "32-bit"),  # found by fuzzing
+    # K + 1 = 2**31 samples: the int32 count wrapped (a review, session 25)
+    ("samples-past-int32", {"simulation": {"t1": 2.0**31 - 1, "sample_period": 1.0,
+                                           "save_every": 2**31 - 1}}, "simulation.t1", "32-bit"),
+    ("bound-minus-inf", {"simulation": {"divergence_bound": -INF}}, "simulation.divergence_bound", "finite"),
     ("delay-over-tiny-period", {"simulation": {"sample_period": 1e-308, "t1": 1e-306}}, "network.delay", "sample periods"),
     ("save-every-not-divisor", {"simulation": {"save_every": 7}}, "simulation.save_every", "divide"),
     ("hidden-zero", {"network": {"hidden": 0}}, "network.hidden", ">= 1"),
@@ -604,6 +608,20 @@ def _objective(sc: nj.Scenario = _SC, names=("F",), **kw) -> nj.Objective:
     return nj.Objective(sc, tuple(tun), **kw)
 
 
+def _assemble(sc: nj.Scenario, disturbance: nj.Disturbance) -> nj.ClosedLoop:
+    """``nj.assemble`` of the parts of ``sc``'s loop, with ``disturbance``."""
+    loop = nj.build(sc)
+    parts = ("plant", "model", "controller", "command", "network", "M0", "N0")
+    return nj.assemble(
+        **{k: getattr(loop, k) for k in parts}, sample_period=sc.sample_period,
+        delay_steps=sc.delay_steps, window=sc.network.window, disturbance=disturbance,
+    )  # fmt: skip
+
+
+#: the paper's design model (28) as a plant, with one extra stable mode (order 3)
+_EXTRA_MODE_PLANT = nj.LinearNormalFormPlant(
+    [[1.0]], [2.0], [-1.0], [-2.0], 1.0, F_extra=[[-1.0]], g_extra=[0.1], h_extra=[0.1]
+)
 _P = nj.Perturbation("plant.z1_z1", relative=0.1)
 _THETA_F = {"network.F": np.log(10.0)}
 
@@ -727,4 +745,60 @@ BAD_PYTHON: list[tuple[str, Callable[[], object], type, str]] = [
     ("seed-grid-fraction", lambda: nj.sweep(
         _SC, [nj.Perturbation("network.init_seed", "grid", values=[1.5])], 2),
      nj.ScenarioError, "perturbation 'network.init_seed'.values"),
+    # session 25 (a review of faults and disturbances): a tuned fault or step that
+    # never comes in the horizon had an exact zero gradient; a sweep of one, or of a
+    # fault with no coefficient, ran identical runs; a relative draw of an infinite
+    # saturation drew NaN for every run, which were counted as diverged
+    ("tune-fault-never-comes", lambda: nj.resolve_tunables(
+        _sub("fault", coefficient="z1_z1", value=2.0), ["fault.value"]), nj.ScenarioError,
+     "fault.value"),
+    ("tune-fault-after-horizon", lambda: nj.resolve_tunables(
+        _sub("fault", coefficient="z1_z1", value=2.0, time=5.0), ["fault.value"]),
+     nj.ScenarioError, "fault.value"),
+    ("tune-step-after-horizon", lambda: nj.resolve_tunables(
+        _sub("disturbance", input_step=1.0, input_step_time=5.0), ["disturbance.input_step"]),
+     nj.ScenarioError, "disturbance.input_step"),
+    ("sweep-fault-without-coefficient", lambda: nj.sweep(
+        _SC, [nj.Perturbation("fault.value", low=0.0, high=1.0)], 2), nj.ScenarioError,
+     "perturbation 'fault.value'"),
+    ("sweep-step-never-comes", lambda: nj.sweep(
+        _sub("disturbance", input_step=1.0), [nj.Perturbation("disturbance.input_step",
+                                                               relative=0.5)], 2),
+     nj.ScenarioError, "perturbation 'disturbance.input_step'"),
+    ("sweep-relative-of-inf", lambda: nj.sweep(
+        _SC, [nj.Perturbation("disturbance.saturation", "normal", relative=0.1)], 2),
+     nj.ScenarioError, "perturbation 'disturbance.saturation'"),
+    ("sweep-normal-about-inf", lambda: nj.sweep(
+        _sub("fault", coefficient="z1_z1"), [nj.Perturbation("fault.time", "normal", std=1.0)],
+        2), nj.ScenarioError, "perturbation 'fault.time'"),
+    # a fault sets one number: on a matrix coefficient it set every entry
+    ("fault-on-a-matrix", lambda: nj.run(_R(_SC, plant=_EXTRA_MODE_PLANT,
+                                            fault=nj.FaultConfig("F_extra", -1.0, 0.1))),
+     nj.ScenarioError, "fault.coefficient"),
+    # nj.Disturbance, which reaches nj.assemble and nj.simulate, checked nothing
+    ("disturbance-saturation-negative", lambda: nj.Disturbance(saturation=-0.5), ValueError,
+     "saturation"),
+    ("disturbance-saturation-0", lambda: nj.Disturbance(saturation=0.0), ValueError,
+     "saturation"),
+    ("disturbance-noise-negative", lambda: nj.Disturbance(noise_std=-0.05), ValueError,
+     "noise_std"),
+    ("disturbance-noise-nan", lambda: nj.Disturbance(noise_std=float("nan")), ValueError,
+     "noise_std"),
+    ("disturbance-fault-time-nan", lambda: nj.Disturbance(fault_time=float("nan")), ValueError,
+     "fault_time"),
+    ("disturbance-step-inf", lambda: nj.Disturbance(input_step=float("inf")), ValueError,
+     "input_step"),
+    ("network-hidden-0", lambda: nj.AdaptiveElement(hidden=0), ValueError, "hidden"),
+    # a review of the statistics: the held-out rate of n draws was taken over n V runs
+    # (a rate of 1.0 with half the runs diverged; a math domain error)
+    ("heldout-structural", lambda: nj.evaluate_heldout(_SC, _SC, [nj.Perturbation(
+        "observer.variant", "structural", values=["known_input", "printed"])], 2,
+        first_index=10, training_indices=()), nj.ScenarioError, "perturbation 'observer.variant'"),
+    ("heldout-grid", lambda: nj.evaluate_heldout(_SC, _SC, [nj.Perturbation(
+        "command.amplitude", "grid", values=[1.0, 2.0])], 2, first_index=10,
+        training_indices=()), nj.ScenarioError, "perturbation 'command.amplitude'"),
+    ("fault-plant-misshapen", lambda: _assemble(_R(_SC, plant=_EXTRA_MODE_PLANT), nj.Disturbance(
+        fault_plant=eqx.tree_at(lambda p: (p.F_extra, p.g_extra, p.h_extra), _EXTRA_MODE_PLANT,
+                                (-np.eye(2), np.ones(2), np.ones(2))))),
+     ValueError, "disturbance.fault_plant"),
 ]  # fmt: skip

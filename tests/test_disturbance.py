@@ -3,10 +3,15 @@ coefficient step. Checked against closed forms and statistics."""
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
+from helpers import compiled_programs
 
 import nmp_jax as nj
+from nmp_jax._scenario import BOUNDS
+from nmp_jax._sweep import Perturbation, sweep
+from nmp_jax._tune import POSITIVE
 
 
 def base(t1=40.0, **sections):
@@ -41,9 +46,12 @@ def test_input_step_starts_at_its_time():
     r0 = nj.run(base(t1=10.0))
     r = nj.run(base(t1=10.0, disturbance={"input_step": 0.5, "input_step_time": 4.0}))
     t = np.asarray(r.t)
-    before, after = t < 4.0, t >= 4.5  # the last RK stage of [3.99, 4] sees t = 4
+    # right-continuous: the sample at t = 4 sees the step, and the last stage of the
+    # step [3.99, 4] takes its left limit, so nothing before t = 4 moves
+    before, after = t < 4.0, t >= 4.0
     np.testing.assert_array_equal(np.asarray(r.y)[before], np.asarray(r0.y)[before])
-    assert np.all(np.abs(np.asarray(r.u_plant)[after] - np.asarray(r.u)[after] - 0.5) < 1e-12)
+    offset = np.asarray(r.u_plant) - np.asarray(r.u)
+    assert np.all(np.abs(offset[after] - 0.5) < 1e-12) and np.all(offset[before] == 0)
 
 
 def test_saturation_limits_the_plant_input_only_when_active():
@@ -141,3 +149,45 @@ def test_disturbance_and_fault_from_toml():
         with pytest.raises(nj.ScenarioError) as e:
             nj.loads_scenario(bad)
         assert e.value.key == key
+
+
+def test_a_noise_level_from_a_file_is_data_and_sweeps():
+    # as a Python float (what the loader gave) it was a static constant: each level
+    # compiled anew, and a sweep of it was refused as "not a numeric setting"
+    sc = nj.loads_scenario("[simulation]\nt1 = 0.3\n[disturbance]\nnoise_std = 0.05\n")
+    assert isinstance(sc.disturbance.noise_std, jax.Array)
+    quiet = nj.run(sc)
+    louder = dataclasses.replace(sc, disturbance=dataclasses.replace(sc.disturbance, noise_std=0.1))
+    with compiled_programs() as compiled:
+        loud = nj.run(louder)
+    assert "jit(_run)" not in compiled, compiled
+    # the noise samples are the level times the same normal draws: twice the level,
+    # twice the noise, whatever the loop does with it
+    n_quiet = np.asarray(quiet.y_meas) - np.asarray(quiet.y)
+    n_loud = np.asarray(loud.y_meas) - np.asarray(loud.y)
+    assert np.max(np.abs(n_quiet)) > 1e-3
+    np.testing.assert_allclose(n_loud, 2 * n_quiet, rtol=1e-9, atol=1e-15)
+    res = sweep(sc, [Perturbation("disturbance.noise_std", "grid", values=[0.0, 0.1])], n=1,
+                key=0, progress=False)  # fmt: skip
+    assert res.plan.param_names == ("disturbance.noise_std",)
+    silent = dataclasses.replace(sc, disturbance=dataclasses.replace(sc.disturbance, noise_std=0.0))
+    i0 = int(np.flatnonzero(res.runs["params"][:, 0] == 0.0)[0])
+    np.testing.assert_allclose(
+        res.runs["nn_rms_error"][i0], float(nj.tracking_rms(nj.run(silent))), rtol=1e-12
+    )
+    assert res.runs["nn_rms_error"][1 - i0] != res.runs["nn_rms_error"][i0]
+
+
+def test_settings_bounded_below_by_zero_are_tuned_on_a_log_scale():
+    # a tuned setting whose bounds refuse negative values must not step there: the
+    # saturation, on an unconstrained scale, reached clip(u, s, -s) = -|s| (a constant
+    # input; nj.run refuses it) with a spurious valley of the loss
+    static = {"network.hidden", "network.window", "network.delay"}
+    seeds = {"network.init_seed", "disturbance.noise_seed"}
+    bounded_below = {p for p, (test, _) in BOUNDS.items() if not test(-1.0)} - static - seeds
+    assert "disturbance.saturation" in bounded_below
+    assert bounded_below <= POSITIVE, bounded_below - POSITIVE
+    sc = base(t1=0.2, disturbance={"saturation": 0.5})
+    _, (t,) = nj.resolve_tunables(sc, ["disturbance.saturation"])
+    assert t.transform == "log"
+    assert float(t.from_theta(t.to_theta(np.asarray(0.5)))) == pytest.approx(0.5, rel=1e-15)

@@ -184,6 +184,11 @@ CLI_BAD_SWEEPS = [
     # the file's [sweep] settings named as its keys (they were `traces`, `seed`)
     ("traces-not-a-divisor", "[sweep]\ntraces = 7\n", "sweep.traces: must divide the number of samples"),
     ("seed-huge", "[sweep]\nseed = 99999999999999999999999\n", "sweep.seed: must be an integer"),
+    # found by a review in session 25: a relative draw of the infinite saturation drew
+    # NaN for every run (counted as diverged); a fault with no coefficient ran
+    # identical runs
+    ("saturation-relative", "[[perturbation]]\npath = 'disturbance.saturation'\nkind = 'normal'\nrelative = 0.1\n", "'disturbance.saturation': disturbance.saturation is inf in the scenario"),
+    ("fault-without-coefficient", "[[perturbation]]\npath = 'fault.time'\nlow = 0.1\nhigh = 0.2\n", "'fault.time': fault.time has no effect: the scenario has no fault"),
 ]  # fmt: skip
 
 

@@ -203,6 +203,20 @@ def test_toml_round_trip_explicit_matrices():
     assert nj.scenario_to_dict(s2) == d
 
 
+def test_a_file_holds_the_simulation_settings_python_may_set():
+    # rtol = 0 (a purely absolute test) was refused by the loader, and a divergence
+    # bound of inf was dropped by scenario_to_toml (the file ran with 1e6)
+    sim = nj.SimulationConfig(
+        t1=0.2, solver="tsit5", adaptive=True, rtol=0.0, atol=1e-9, divergence_bound=math.inf
+    )
+    s = nj.Scenario(simulation=sim)
+    text = nj.scenario_to_toml(s)
+    assert "divergence_bound = inf" in text
+    back = nj.loads_scenario(text)
+    assert back.simulation == sim
+    assert nj.scenario_to_dict(back) == nj.scenario_to_dict(s)
+
+
 def test_dict_round_trip_of_default():
     d = nj.scenario_to_dict(nj.Scenario())
     assert nj.scenario_to_dict(nj.scenario_from_dict(d)) == d

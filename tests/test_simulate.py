@@ -193,6 +193,18 @@ def test_fixed_step_implicit_failure_is_reported_not_garbage(convergence_referen
     assert np.all(np.isnan(np.asarray(r.y)[1:]))
 
 
+@pytest.mark.parametrize("solver", ["kvaerno4", "kvaerno5"])
+def test_fixed_step_implicit_solvers_at_tolerances_near_roundoff(solver):
+    # VeryChord judged its iteration diverged once its corrections reached roundoff:
+    # at rtol 1e-12, atol 1e-14 the example was solver_failure within 0.22 s. The root
+    # tolerances are now at least 100 ulps; the run agrees with RK4's (to its error)
+    cfg = nj.SimulationConfig(t1=0.3, solver=solver, rtol=1e-12, atol=1e-14)
+    r = nj.run(nj.Scenario(simulation=cfg))
+    assert r.status_name == "finished"
+    rk4 = nj.run(nj.Scenario(simulation=nj.SimulationConfig(t1=0.3)))
+    np.testing.assert_allclose(np.asarray(r.y), np.asarray(rk4.y), rtol=0, atol=1e-8)
+
+
 # ======================================================================================
 # 7. vmap equals a loop of single runs; jit equals eager
 # ======================================================================================
@@ -292,20 +304,35 @@ def test_divergence_check_is_the_max_norm_bound_with_nan_as_diverged():
     from nmp_jax._simulate import _within
 
     rng = np.random.default_rng(0)
-    bound = 1e6
-    for case in range(40):
-        x = rng.normal(size=27) * 10.0 ** rng.integers(0, 8)
-        N = rng.normal(size=(6, 10)) * 10.0 ** rng.integers(0, 8)
-        if case % 5 == 1:
-            x[rng.integers(27)] = np.nan
-        if case % 5 == 2:
-            N[rng.integers(6), rng.integers(10)] = -np.inf
-        if case % 5 == 3:
-            N[0, 0] = -bound  # at the bound: within
-        v = np.abs(np.concatenate([x, N.ravel()]))
-        expected = not np.isnan(v).any() and v.max() <= bound
-        got = bool(_within((jnp.asarray(x), jnp.asarray(N)), bound))
-        assert got == bool(expected), case
+    # bound = inf: only a non-finite state is a divergence (|inf| <= inf held, so an
+    # infinite state ran on as alive, found by a review)
+    for bound in (1e6, np.inf):
+        for case in range(40):
+            x = rng.normal(size=27) * 10.0 ** rng.integers(0, 8)
+            N = rng.normal(size=(6, 10)) * 10.0 ** rng.integers(0, 8)
+            if case % 5 == 1:
+                x[rng.integers(27)] = np.nan
+            if case % 5 == 2:
+                N[rng.integers(6), rng.integers(10)] = -np.inf
+            if case % 5 == 3:
+                N[0, 0] = -min(bound, 1e300)  # at the bound (or huge): within
+            v = np.abs(np.concatenate([x, N.ravel()]))
+            expected = np.isfinite(v).all() and v.max() <= bound
+            got = bool(_within((jnp.asarray(x), jnp.asarray(N)), bound))
+            assert got == bool(expected), (bound, case)
+
+
+def test_an_infinite_state_is_a_divergence_without_a_bound():
+    # huge gains overflow within 0.05 s; with no bound the first infinite state ends
+    # the run, and every sample before it is finite
+    sc = nj.Scenario(
+        network=nj.NetworkConfig(F=1e6, G=1e6),
+        simulation=nj.SimulationConfig(t1=0.1, divergence_bound=float("inf")),
+    )
+    r = nj.run(sc)
+    t_div = _check_divergence_record(r, 0.1)
+    bounded = nj.run(dataclasses.replace(sc, simulation=nj.SimulationConfig(t1=0.1)))
+    assert float(bounded.t_diverged) < t_div  # 1e6 is crossed before inf
 
 
 def test_forward_mode_form_gives_the_same_tangents():
@@ -393,6 +420,18 @@ def test_save_every_keeps_every_nth_sample():
             rtol=1e-12,
             atol=1e-14,
         )
+
+
+def test_the_saved_file_keeps_the_metrics_of_every_sample():
+    # traj.npz (Result.to_numpy) left the running metrics out: with save_every > 1 the
+    # file could not give the RMS or max |u| that the command line prints
+    full = simulate_scenario(nominal_scenario(compensator=False))
+    saved = simulate_scenario(nominal_scenario(compensator=False, save_every=10)).to_numpy()
+    e = np.asarray(full.y_ref) - np.asarray(full.y)
+    assert int(saved["metrics.count"]) == e.size
+    np.testing.assert_allclose(saved["metrics.sum_e2"], np.sum(e**2), rtol=1e-12)
+    np.testing.assert_allclose(saved["metrics.max_abs_u"], np.max(np.abs(full.u)), rtol=1e-12)
+    assert saved["y"].size < e.size / 9
 
 
 def test_static_controller_runs():

@@ -287,6 +287,69 @@ def test_summary_of_all_diverged_has_no_nan():
     assert s["nn"]["bounded"] == 0 and s["nn"]["rms_error"]["q50"] is None
 
 
+@pytest.mark.parametrize(
+    "path,other",
+    [("network.hidden", 4), ("network.window", 4), ("network.delay", 0.3),
+     ("compensator.enabled", False), ("observer.variant", "printed")],
+)  # fmt: skip
+def test_the_nominal_loop_is_the_same_in_every_structural_variant(path, other):
+    # why the summary counts the nominal runs of one variant only: the nominal loop
+    # (the controller alone) reads none of the structural settings
+    from nmp_jax._sweep import _replace_static
+
+    sc = short_scenario(t1=1.0)
+    a = nj.run(nj.nominal_scenario(sc))
+    b = nj.run(nj.nominal_scenario(_replace_static(sc, path, other)))
+    np.testing.assert_array_equal(np.asarray(a.y), np.asarray(b.y))
+    assert np.max(np.abs(np.asarray(a.y))) > 0.1
+
+
+def test_summary_of_structural_variants_per_variant_and_nominal_once():
+    # the variants rerun the same draws: pooled, the nominal runs were counted once per
+    # variant and given a Wilson interval over n V runs as if independent (a review)
+    import scipy.stats
+
+    perts = [Perturbation("network.hidden", "structural", values=[2, 6]),
+             Perturbation("command.amplitude", low=0.5, high=6.0)]  # fmt: skip
+    r = sweep(short_scenario(t1=4.0), perts, n=8, key=2, chunk_size=8, progress=False)
+    runs, s = r.runs, r.summary
+    v = runs["variant"]
+    # the nominal twins are the same runs in both variants (to roundoff: two programs)
+    np.testing.assert_array_equal(runs["nominal_status"][v == 0], runs["nominal_status"][v == 1])
+    np.testing.assert_allclose(
+        runs["nominal_rms_error"][v == 0], runs["nominal_rms_error"][v == 1], rtol=1e-12
+    )
+    nominal_ok = runs["nominal_status"][v == 0] == 0
+    assert s["nominal"]["runs"] == 8 and s["nominal"]["bounded"] == nominal_ok.sum()
+    ci = scipy.stats.binomtest(int(nominal_ok.sum()), 8).proportion_ci(method="wilson")
+    np.testing.assert_allclose(s["nominal"]["bounded_rate_ci95"], [ci.low, ci.high], rtol=1e-7)
+    assert s["nn"]["runs"] == 16 and s["nn"]["bounded_rate_ci95"] is None  # pooled: no interval
+    for j, block in enumerate(s["per_variant"]):
+        assert block["variant"] == {"network.hidden": [2, 6][j]}
+        ok = runs["nn_status"][v == j] == 0
+        assert block["nn"]["runs"] == 8 and block["nn"]["bounded"] == ok.sum()
+        if ok.any():
+            med = np.median(runs["nn_rms_error"][v == j][ok])
+            assert block["nn"]["rms_error"]["q50"] == pytest.approx(med, rel=1e-12)
+        both = ok & nominal_ok
+        assert block["paired"]["both_bounded"] == both.sum()
+    assert sum(b["nn"]["bounded"] for b in s["per_variant"]) == s["nn"]["bounded"]
+    assert all(d.get("variant", 0) == 0 for d in s["nominal_diverged_runs"])
+    with pytest.raises(ValueError, match="`successes`"):
+        wilson_interval(6, 3)
+
+
+def test_a_grid_value_given_twice_is_refused_before_the_sweep_runs():
+    # it ran the whole sweep, wrote it, and then failed in the map ("do not hold the grid")
+    perts = [Perturbation("command.amplitude", "grid", values=[1.0, 1.0, 2.0])]
+    with pytest.raises(nj.ScenarioError, match="gives 1.0 twice") as e:
+        sweep(short_scenario(), perts, n=1, progress=False)
+    assert e.value.key == "perturbation 'command.amplitude'.values"
+    twice = [Perturbation("network.hidden", "structural", values=[4, 4])]
+    with pytest.raises(nj.ScenarioError, match="gives 4 twice"):
+        sweep(short_scenario(), twice, n=1, progress=False)
+
+
 def test_summary_names_runs_by_their_draw_index():
     # a sweep from first_index = 100 (a second host's share of the draws): the runs
     # listed are draws 100-102, not rows 0-2 (found by a review in session 23)
@@ -483,6 +546,16 @@ def test_the_noise_seed_is_the_sweeps_own():
     assert e.value.key == "disturbance.noise_seed"
     plan = nj._sweep.make_plan(sc, [Perturbation("disturbance.*", relative=0.1)], 2)
     assert plan.draws and "disturbance.noise_seed" not in plan.param_names
+    # nor what it cannot vary: the infinite step time and saturation (a draw about inf
+    # is not a number) and the step that never comes; named, each is an error
+    assert plan.param_names == ("disturbance.input_constant",)
+    for path in ("disturbance.saturation", "disturbance.input_step"):
+        with pytest.raises(nj.ScenarioError) as e:
+            nj._sweep.make_plan(sc, [Perturbation(path, relative=0.1)], 2)
+        assert e.value.key == f"perturbation {path!r}"
+    with pytest.raises(nj.ScenarioError, match="matches no setting it can vary") as e:
+        nj._sweep.make_plan(sc, [Perturbation("fault.*", low=0.0, high=1.0)], 2)
+    assert e.value.key == "perturbation 'fault.*'"
 
 
 def test_perturbations_of_array_and_traced_numbers_are_still_taken():
@@ -733,7 +806,9 @@ def test_sweep_map_places_runs_by_their_grid_values_in_each_variant():
     statuses = set()
     for j, hidden in enumerate((3, 5)):
         fig = plots.sweep_map(res, variant=j)
-        assert fig.axes[0].get_title().endswith("network.hidden = " + str(hidden))
+        # the adaptive loop's map names the variant; the nominal loop is every variant's
+        assert fig.axes[1].get_title().endswith("network.hidden = " + str(hidden))
+        assert "network.hidden" not in fig.axes[0].get_title()
         for ax, nominal in zip(fig.axes[:2], (True, False), strict=True):
             got = np.asarray(ax.collections[0].get_array()).reshape(2, 2)
             want = np.empty((2, 2))

@@ -82,6 +82,18 @@ def test_every_tunable_gradient_matches_finite_differences(all_params):
     assert checked == sum(np.size(v) for v in theta.values()) >= 11
 
 
+def test_sensitivity_is_the_norm_of_each_parameters_gradient(all_params):
+    # the README's sensitivity table: |d loss / d theta| by parameter, a matrix's as the
+    # norm over its Cholesky factor's entries (each checked against differences above)
+    from nmp_jax._tune import sensitivity
+
+    obj, theta, _, grad = all_params
+    sens = sensitivity(obj, theta)
+    assert set(sens) == set(grad)
+    for k, g in grad.items():
+        assert sens[k] == pytest.approx(float(np.linalg.norm(np.ravel(g))), rel=1e-12), k
+
+
 def test_adaptation_matters_on_the_gradient_horizon(all_params):
     # the network's gains have a nonzero effect: the loss moves when F does
     obj, theta, _, grad = all_params
@@ -431,6 +443,33 @@ def test_heldout_pairs_runs_whose_draws_are_around_a_tuned_setting():
         rms = [float(nj.tracking_rms(nj.run(at(F)))) for F in drawn[name]]
         assert ev[name]["bounded"] == 2
         np.testing.assert_allclose(ev[name]["rms_error_median"], np.median(rms), rtol=1e-10)
+
+
+def test_sensitivity_leaves_out_what_the_batch_draws():
+    # `--sensitivity` tuned every parameter at once, so a batch drawing network.F afresh
+    # in every run stopped a tune of G (found by a review in session 25)
+    from nmp_jax._tune import sensitivity_objective
+
+    sc, tun = resolve_tunables(nj.Scenario(simulation=nj.SimulationConfig(t1=0.2)), ["G"])
+    draw_F = (Perturbation("network.F", low=5.0, high=15.0),)
+    obj = Objective(sc, tuple(tun), perturbations=draw_F, batch=2)
+    every, names = sensitivity_objective(obj)
+    assert "F" not in names and {"G", "k", "speed", "Q", "lqr_R"} <= set(names)
+    assert every.batch == 2 and every.perturbations == draw_F
+    assert {t.path for t in every.tunables} >= {"network.G", "observer.speed", "Q"}
+
+
+def test_heldout_leaves_out_improvements_relative_to_a_zero_error():
+    # a zero command from rest: both errors are exactly 0, so the relative improvement
+    # is undefined; it made the median and mean NaN (the sweep's summary leaves such
+    # draws out, and now so does this)
+    sc = nj.Scenario(simulation=nj.SimulationConfig(t1=0.2))
+    tuned = eqx.tree_at(lambda s: s.network.F, sc, jnp.asarray(20.0, float))
+    perts = [Perturbation("command.amplitude", low=0.0, high=0.0)]
+    ev = evaluate_heldout(sc, tuned, perts, 2, first_index=10, training_indices=())
+    assert ev["default"]["rms_error_median"] == 0.0 and ev["paired"]["both_bounded"] == 2
+    assert ev["paired"]["relative_rms_improvement_median"] is None
+    json.dumps(ev, allow_nan=False)
 
 
 def test_tune_names_the_optimizer_when_theta_turns_non_finite(tmp_path):
