@@ -33,6 +33,13 @@ def transfer_function_to_ss(num: ArrayLike, den: ArrayLike) -> tuple[Array, Arra
     den = jnp.atleast_1d(jnp.asarray(den, dtype=float))
     if num.ndim != 1 or den.ndim != 1:
         raise ValueError("`num` and `den` must be 1-D coefficient sequences.")
+    if not isinstance(den, jax.core.Tracer) and not bool(den[0] != 0):
+        # it divided by 0: a realisation of inf and NaN, refused later as "not Hurwitz"
+        raise ValueError(f"`den` must have a nonzero leading coefficient, got {den.tolist()}.")
+    if not isinstance(num, jax.core.Tracer):
+        # leading zeros are no power of s: [0, -1, -1] / [1, 2.6] is proper
+        nz = np.flatnonzero(np.asarray(num) != 0)
+        num = num[nz[0] :] if nz.size else num[-1:]
     if num.shape[0] > den.shape[0]:
         raise ValueError(
             f"transfer function is improper: len(num)={num.shape[0]} > len(den)={den.shape[0]}."
@@ -175,12 +182,23 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
     return jnp.linalg.solve(T, G)
 
 
-def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = 40) -> Array:
+#: Newton-Kleinman iterations of :func:`lqr`: from ``K0 = 0`` the error about halves
+#: per step until it is near, then falls quadratically, so the count bounds the gains
+#: that converge. 40 (before session 25) left the LTR gain of ``ltr_q = 1e9`` 0.2 % off
+#: and that of ``1e12`` 213 % off, silently; 100 meets scipy's to 5e-10 at ``1e12``
+#: (4e-7 at ``1e14``), and costs the design about 0.1 ms more.
+NEWTON_ITERATIONS = 100
+
+
+def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITERATIONS) -> Array:
     """LQR gain ``K`` (``u = -K x``) for ``x' = A x + B u``, cost ``x'Qx + u'Ru``.
 
     Newton-Kleinman iteration on the algebraic Riccati equation, from ``K0 = 0``; this
     needs ``A`` Hurwitz (true wherever we call it: the error dynamics ``Abar``).
-    Each iteration is one Lyapunov solve; convergence is quadratic.
+    Each iteration is one Lyapunov solve; convergence is quadratic once the iterate is
+    near, after a phase in which the error about halves per iteration, about
+    ``log2`` of the gain's size (see :data:`NEWTON_ITERATIONS`). There is no
+    convergence test: a gain too large for the count comes back unconverged.
 
     Parameters
     ----------
@@ -202,7 +220,9 @@ def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = 40) -> Arra
     return jax.lax.fori_loop(0, iterations, newton, K0)
 
 
-def kalman_gain(A: Array, C: Array, W: Array, V: Array, *, iterations: int = 40) -> Array:
+def kalman_gain(
+    A: Array, C: Array, W: Array, V: Array, *, iterations: int = NEWTON_ITERATIONS
+) -> Array:
     """Steady-state Kalman filter gain ``L`` (``A - L C`` stable); dual of :func:`lqr`.
 
     Parameters

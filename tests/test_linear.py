@@ -127,6 +127,35 @@ def test_kalman_gain_is_dual_of_care(n, p):
     assert np.all(np.linalg.eigvals(A - L @ C).real < 0)
 
 
+@pytest.mark.parametrize("ltr_q", [1e6, 1e9, 1e12])
+def test_kalman_gain_of_a_large_recovery_gain_converges(ltr_q):
+    # the LTR noise I + q^2 bbar bbar^T of the example's compensator: from K0 = 0 the
+    # Newton-Kleinman error halves per step before it falls quadratically, and 40
+    # iterations left the gain at q = 1e9 0.2 % off and at 1e12 213 % off, silently
+    # (found by a review); against scipy's Riccati solver
+    loop = nj.build(nj.Scenario())
+    Abar, bbar, Cbar = (np.asarray(x) for x in (loop.reference.Abar, loop.reference.bbar,
+                                                loop.reference.Cbar))  # fmt: skip
+    W = np.eye(3) + ltr_q**2 * np.outer(bbar, bbar)
+    L = np.asarray(nj.kalman_gain(jnp.asarray(Abar), jnp.asarray(Cbar), jnp.asarray(W), jnp.eye(2)))
+    Lref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, W, np.eye(2)) @ Cbar.T
+    assert np.max(np.abs(L - Lref)) <= 1e-8 * np.max(np.abs(Lref))
+
+
+def test_tf_to_ss_leading_zeros():
+    # a zero leading denominator divided by 0 (inf and NaN, refused later as "not
+    # Hurwitz"); leading zeros of the numerator are no power of s
+    with pytest.raises(ValueError, match="`den` must have a nonzero leading coefficient"):
+        nj.transfer_function_to_ss([1.0], [0.0, 1.0, 2.6])
+    padded = nj.transfer_function_to_ss([0.0, -1.0, -1.0], [1.0, 2.6])
+    for a, b in zip(padded, nj.transfer_function_to_ss([-1.0, -1.0], [1.0, 2.6]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    A, b, c, d = (np.asarray(x) for x in padded)
+    num, den = scipy.signal.ss2tf(A, b[:, None], c[None, :], np.atleast_2d(d))
+    np.testing.assert_allclose(num[0][-2:], [-1.0, -1.0], rtol=1e-12)
+    np.testing.assert_allclose(den, [1.0, 2.6], rtol=1e-12)
+
+
 # -- pole placement, Hurwitz test ------------------------------------------------------
 
 
