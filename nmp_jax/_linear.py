@@ -186,7 +186,8 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
 #: per step until it is near, then falls quadratically, so the count bounds the gains
 #: that converge. 40 (before session 25) left the LTR gain of ``ltr_q = 1e9`` 0.2 % off
 #: and that of ``1e12`` 213 % off, silently; 100 meets scipy's to 5e-10 at ``1e12``
-#: (4e-7 at ``1e14``), and costs the design about 0.1 ms more.
+#: (4e-7 at ``1e14``). ``design_of`` of the example: 1.6-1.9 ms against 1.2 ms with 40
+#: (medians of 30, two processes each; session 25).
 NEWTON_ITERATIONS = 100
 
 
