@@ -401,7 +401,7 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
             grids.append((path, tuple(float(v) for v in p.values)))
         else:
             draws += [(path, p) for path in _numeric_paths(scenario, p.path)]
-    draws, grids = _drop_what_cannot_vary(scenario, draws, grids)
+    draws = _drop_what_cannot_vary(scenario, draws, grids)
     for path, p in draws:
         nominal = _get(scenario, path)
         _check_draw_shapes(f"perturbation {p.path!r}", path, p, np.shape(nominal))
@@ -422,7 +422,7 @@ def make_plan(scenario: Scenario, perturbations: Sequence[Perturbation], n: int)
         if path in BOUNDS:  # all scalars
             _check_reach(f"perturbation {p.path!r}", path, _reach(p, _get(scenario, path)))
     # a value given twice ran twice, and the grid's maps then could not place it
-    for key, values in [(g, v) for g, v in grids] + [(p.path, p.values) for p in structural]:
+    for key, values in grids + [(p.path, p.values) for p in structural]:
         seen = [v for i, v in enumerate(values) if v in values[:i]]
         if seen:
             raise ScenarioError(
@@ -465,12 +465,12 @@ def _not_a_number_about(scenario: Scenario, path: str, p: Perturbation) -> str |
     )
 
 
-def _drop_what_cannot_vary(scenario: Scenario, draws: list, grids: list) -> tuple[list, list]:
-    """The draws and grids, less the settings whose runs could not differ: a draw about
+def _drop_what_cannot_vary(scenario: Scenario, draws: list, grids: list) -> list:
+    """The draws, less the settings whose runs could not differ: a draw about
     an infinite value (all NaN or inf) or a setting that is switched off
     (:func:`~nmp_jax._scenario.switched_off_because`). A setting named is an error
-    naming the perturbation; a wildcard (``disturbance.*``) leaves it out, and one that
-    leaves out everything is an error."""
+    naming the perturbation (a grid always names its setting); a wildcard
+    (``disturbance.*``) leaves it out, and one that leaves out everything is an error."""
     named = {}
     for path, p in draws:
         if reason := _not_a_number_about(scenario, path, p):
@@ -491,7 +491,7 @@ def _drop_what_cannot_vary(scenario: Scenario, draws: list, grids: list) -> tupl
             raise ScenarioError(
                 f"perturbation {key!r}", f"matches no setting it can vary ({reasons})"
             )
-    return kept, grids
+    return kept
 
 
 def _check_draw_shapes(key: str, path: str, p: Perturbation, shape: tuple[int, ...]) -> None:

@@ -608,12 +608,17 @@ def _objective(sc: nj.Scenario = _SC, names=("F",), **kw) -> nj.Objective:
     return nj.Objective(sc, tuple(tun), **kw)
 
 
+def loop_parts(loop: nj.ClosedLoop) -> dict:
+    """The parts of a built loop that ``nj.assemble`` takes as keyword arguments (all
+    but the sizes and the design arguments)."""
+    names = ("plant", "model", "controller", "command", "network", "M0", "N0")
+    return {name: getattr(loop, name) for name in names}
+
+
 def _assemble(sc: nj.Scenario, disturbance: nj.Disturbance) -> nj.ClosedLoop:
     """``nj.assemble`` of the parts of ``sc``'s loop, with ``disturbance``."""
-    loop = nj.build(sc)
-    parts = ("plant", "model", "controller", "command", "network", "M0", "N0")
     return nj.assemble(
-        **{k: getattr(loop, k) for k in parts}, sample_period=sc.sample_period,
+        **loop_parts(nj.build(sc)), sample_period=sc.sample_period,
         delay_steps=sc.delay_steps, window=sc.network.window, disturbance=disturbance,
     )  # fmt: skip
 

@@ -33,6 +33,7 @@ from helpers import (
     MALFORMED_TOML,
     UNSTABLE_COMP,
     assert_same_runs,
+    loop_parts,
     to_toml,
     toml_value,
 )
@@ -1079,7 +1080,6 @@ def test_legitimate_python_inputs_pass_the_checks():
     with pytest.raises(ValueError, match="^`save_every`=1 saves 20000000"):
         nj.simulate(nj.build(long), long.simulation)  # simulate names its own argument
     loop = nj.build(sc)
-    fields = {f.name: getattr(loop, f.name) for f in dataclasses.fields(loop)}
-    kw = {k: fields[k] for k in ("plant", "model", "controller", "command", "network", "M0", "N0")}
+    kw = loop_parts(loop)
     assembled = nj.assemble(**kw, sample_period=0.01, delay_steps=20.0, window=3)
     assert assembled.delay_steps == 20

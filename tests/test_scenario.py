@@ -20,6 +20,7 @@ from helpers import (
     UNSTABLE_COMP,
     adaptive_scenario,
     compiled_programs,
+    loop_parts,
     program_primitives,
     simulate_scenario,
 )
@@ -269,10 +270,7 @@ def test_assemble_refuses_a_design_of_another_size():
     loop = nj.build(sc)
     second_order = nj.LinearController.from_transfer_function([1.0, 1.0], [1.0, 3.0, 2.0])
     other = nj.design(model=loop.model, controller=second_order, checks=False)
-    parts = {
-        name: getattr(loop, name)
-        for name in ("plant", "model", "controller", "command", "network", "M0", "N0")
-    }
+    parts = loop_parts(loop)
     with pytest.raises(ValueError, match="`design` is of a loop with 4 linear states.* have 3"):
         nj.assemble(**parts, sample_period=0.01, delay_steps=20, window=3, design=other)
     # the loop's own design fits (no error)
@@ -282,10 +280,7 @@ def test_assemble_refuses_a_design_of_another_size():
 def test_assemble_defaults_to_the_scenarios_observer():
     # the printed observer (21) diverges in the example, so neither entry point defaults to it
     loop = nj.build(nj.Scenario())
-    parts = {
-        name: getattr(loop, name)
-        for name in ("plant", "model", "controller", "command", "network", "M0", "N0")
-    }
+    parts = loop_parts(loop)
     own = nj.assemble(
         **parts, sample_period=0.01, delay_steps=20, window=3, compensator=loop.compensator
     )

@@ -82,16 +82,19 @@ def test_every_tunable_gradient_matches_finite_differences(all_params):
     assert checked == sum(np.size(v) for v in theta.values()) >= 11
 
 
-def test_sensitivity_is_the_norm_of_each_parameters_gradient(all_params):
+def test_sensitivity_against_finite_differences(all_params):
     # the README's sensitivity table: |d loss / d theta| by parameter, a matrix's as the
-    # norm over its Cholesky factor's entries (each checked against differences above)
+    # norm over its Cholesky factor's entries; against Richardson differences of the
+    # loss in theta (a log gain, bias as it is, Q's 21 factor entries)
     from nmp_jax._tune import sensitivity
 
     obj, theta, _, grad = all_params
     sens = sensitivity(obj, theta)
     assert set(sens) == set(grad)
-    for k, g in grad.items():
-        assert sens[k] == pytest.approx(float(np.linalg.norm(np.ravel(g))), rel=1e-12), k
+    f = lambda th: value(obj, th)
+    for path in ("network.F", "network.bias", "Q"):
+        fd = [richardson_fd(f, theta, path, i, h=1e-3) for i in range(np.size(theta[path]))]
+        assert sens[path] == pytest.approx(float(np.linalg.norm(fd)), rel=1e-5), path
 
 
 def test_adaptation_matters_on_the_gradient_horizon(all_params):
