@@ -14,6 +14,7 @@ from ._command import Command as Command
 from ._compensator import Compensator as Compensator
 from ._compensator import augmented_error_matrix as augmented_error_matrix
 from ._compensator import design_compensator as design_compensator
+from ._compensator import separation_coordinates as separation_coordinates
 from ._control import controller_from_control as controller_from_control
 from ._control import design_from_control as design_from_control
 from ._control import design_model_from_control as design_model_from_control
@@ -24,10 +25,12 @@ from ._design import LinearController as LinearController
 from ._design import ReferenceModel as ReferenceModel
 from ._design import reference_model as reference_model
 from ._disturbance import Disturbance as Disturbance
+from ._linear import care_residual as care_residual
 from ._linear import is_hurwitz as is_hurwitz
 from ._linear import kalman_gain as kalman_gain
 from ._linear import lqr as lqr
 from ._linear import observer_gain_scaled_poles as observer_gain_scaled_poles
+from ._linear import solve_care as solve_care
 from ._linear import solve_lyapunov as solve_lyapunov
 from ._linear import solve_sylvester as solve_sylvester
 from ._linear import transfer_function_to_ss as transfer_function_to_ss

@@ -19,11 +19,17 @@ from jaxtyping import Array, ArrayLike
 
 from ._buffer import RingBuffer, buffer_length
 from ._command import Command
-from ._compensator import Compensator, augmented_error_matrix
+from ._compensator import Compensator, augmented_error_matrix, separation_coordinates
 from ._design import DesignModel, LinearController, ReferenceModel, reference_model
 from ._disturbance import Disturbance
 from ._fields import require_instance, stack_scalars, static_problem
-from ._linear import is_hurwitz, is_positive_definite, observer_gain_scaled_poles, solve_lyapunov
+from ._linear import (
+    NEWTON_ITERATIONS,
+    is_hurwitz,
+    is_positive_definite,
+    observer_gain_scaled_poles,
+    solve_lyapunov,
+)
 from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
 from ._plant import AbstractPlant
@@ -173,9 +179,21 @@ class Design(eqx.Module):
             ),
             (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
         ]
+        if self.compensator is not None and self.compensator.converged is not None:
+            checks.append(
+                (
+                    self.compensator.converged,
+                    "compensator: the LQR or LTR Riccati equation did not converge "
+                    f"(Newton-Kleinman, {NEWTON_ITERATIONS} iterations); lqr_R, lqr_Q "
+                    "or ltr_q is too extreme",
+                )
+            )
         if self.compensator is not None:
             # before the observer check: the observer is designed from L
-            checks.append((is_hurwitz(self.observer.A), "compensator: L of (26) is not Hurwitz"))
+            L, n = self.observer.A, self.reference.Abar.shape[0]
+            if self.compensator.order == n:
+                L = separation_coordinates(L, n)
+            checks.append((is_hurwitz(L), "compensator: L of (26) is not Hurwitz"))
         checks.append(
             (
                 is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike
 
-from ._linear import kalman_gain, lqr
+from ._linear import solve_care
 
 
 class Compensator(eqx.Module):
@@ -23,12 +23,16 @@ class Compensator(eqx.Module):
         The compensator's state matrix and its input matrix from ``z``.
     c_dc, d_dc
         Its output row and direct term, ``u_dc = c_dc^T x_dc + d_dc z``.
+    converged
+        From :func:`design_compensator`: whether both Riccati solves converged (a
+        design check); ``None`` for a compensator given by its matrices.
     """
 
     A_dc: Array
     B_dc: Array
     c_dc: Array
     d_dc: Array
+    converged: Array | None = None
 
     @property
     def order(self) -> int:
@@ -71,11 +75,16 @@ def design_compensator(
     """
     n, p = Abar.shape[0], Cbar.shape[0]
     R = jnp.reshape(jnp.asarray(lqr_R, Abar.dtype), (1, 1))
-    K = lqr(Abar, bbar[:, None], lqr_Q, R)[0]
+    X, lqr_ok = solve_care(Abar, bbar[:, None], lqr_Q, R)
+    K = bbar @ X / R[0, 0]
     W = jnp.eye(n, dtype=Abar.dtype) + jnp.asarray(ltr_q, Abar.dtype) ** 2 * jnp.outer(bbar, bbar)
-    Lf = kalman_gain(Abar, Cbar, W, jnp.eye(p, dtype=Abar.dtype))
+    # the filter Riccati equation is the dual one; unit measurement noise, so Lf = Y Cbar^T
+    Y, ltr_ok = solve_care(Abar.T, Cbar.T, W, jnp.eye(p, dtype=Abar.dtype))
+    Lf = Y @ Cbar.T
     A_dc = Abar - jnp.outer(bbar, K) - Lf @ Cbar
-    return Compensator(A_dc=A_dc, B_dc=Lf, c_dc=-K, d_dc=jnp.zeros(p, Abar.dtype))
+    return Compensator(
+        A_dc=A_dc, B_dc=Lf, c_dc=-K, d_dc=jnp.zeros(p, Abar.dtype), converged=lqr_ok & ltr_ok
+    )
 
 
 def augmented_error_matrix(
@@ -97,3 +106,27 @@ def augmented_error_matrix(
             [c.B_dc @ Cbar, c.A_dc],
         ]
     )
+
+
+def separation_coordinates(L: Array, n: int) -> Array:
+    """``L`` of (26) in the coordinates ``(E, E - x_dc)``, for a compensator of the order
+    ``n`` of ``E``: a similarity, so the spectrum is that of ``L``.
+
+    For an observer-based compensator (:func:`design_compensator`) this form is block
+    triangular, with ``Abar - bbar K`` and ``Abar - Lf Cbar`` on its diagonal (the
+    separation principle). At a large ``ltr_q`` the Lyapunov test of ``L`` itself
+    fails on its scaling (from ``ltr_q = 1e8`` on the example, with both factors
+    stable); of this form it does not.
+
+    Parameters
+    ----------
+    L
+        ``L`` of (26), ``(2 n, 2 n)``.
+    n
+        The order of ``E`` (and of the compensator).
+    """
+    if L.shape != (2 * n, 2 * n):
+        raise ValueError(f"`L` must have shape {(2 * n, 2 * n)}, got {L.shape}.")
+    L11, L12, L21, L22 = L[:n, :n], L[:n, n:], L[n:, :n], L[n:, n:]
+    # T L T with T = T^-1 = [[I, 0], [I, -I]], written out blockwise
+    return jnp.block([[L11 + L12, -L12], [(L11 + L12) - (L21 + L22), L22 - L12]])

@@ -8,6 +8,8 @@ differentiable.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg
@@ -182,24 +184,131 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
     return jnp.linalg.solve(T, G)
 
 
-#: Newton-Kleinman iterations of :func:`lqr`: from ``K0 = 0`` the error about halves
-#: per step until it is near, then falls quadratically, so the count bounds the gains
-#: that converge. 40 (before session 25) left the LTR gain of ``ltr_q = 1e9`` 0.2 % off
-#: and that of ``1e12`` 213 % off, silently; 100 meets scipy's to 5e-10 at ``1e12``
-#: (4e-7 at ``1e14``). ``design_of`` of the example: 1.6-1.9 ms against 1.2 ms with 40
-#: (medians of 30, two processes each; session 25).
-NEWTON_ITERATIONS = 100
+#: Newton-Kleinman iterations of :func:`solve_care` at most. From ``X0 = 0`` the error
+#: about halves per iteration until it is near, in the small entries of ``X`` for
+#: longest: on the example's LTR equation it stops after 11 iterations at
+#: ``ltr_q = 10``, 64 at ``1e9`` and 83 at ``1e12`` (measured; session 26).
+NEWTON_ITERATIONS = 200
+
+#: :func:`solve_care` stops when :func:`care_residual` is at most this many ulps, or
+#: when no entry of ``X`` changes by more than that relative to itself (entries under
+#: 100 ulps of the largest count as that size).
+CARE_TOLERANCE_ULPS = 256
+
+
+def care_residual(A: Array, B: Array, Q: Array, R: Array, X: Array) -> Array:
+    """Componentwise relative residual of ``A^T X + X A - X S X + Q = 0``,
+    ``S = B R^-1 B^T``: the largest ``|residual|_ij`` over
+    ``(|A^T| |X| + |X| |A| + |X| |S| |X| + |Q|)_ij``, the bound of its rounding errors.
+
+    About 1 ulp at a solution and 1 far from it, NaN for a non-finite ``X``; unchanged
+    by a diagonal scaling of the states, so it sees the small entries of ``X`` too. (A
+    residual relative to the largest term did not: at ``ltr_q = 1e14`` on the example it
+    was 1e-16 for an ``X`` whose ``(3, 3)`` entry was 5.8 against 0.36.)
+
+    Parameters
+    ----------
+    A, B, Q, R
+        The equation, as in :func:`solve_care`.
+    X
+        The candidate solution.
+    """
+    S = B @ jnp.linalg.solve(R, B.T)
+    residual = A.T @ X + X @ A - X @ S @ X + Q
+    aA, aX = jnp.abs(A), jnp.abs(X)
+    bound = aA.T @ aX + aX @ aA + aX @ jnp.abs(S) @ aX + jnp.abs(Q)
+    # an entry with a zero bound is exactly zero; NaN still propagates
+    return jnp.max(jnp.abs(residual) / jnp.where(bound == 0, 1, bound))
+
+
+def _relative_change(old: Array, new: Array) -> Array:
+    floor = 100 * jnp.finfo(new.dtype).eps * jnp.max(jnp.abs(new))
+    return jnp.max(jnp.abs(new - old) / jnp.maximum(jnp.abs(new), floor))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _care(A: Array, B: Array, Q: Array, R: Array, iterations: int) -> Array:
+    Rinv = jnp.linalg.inv(R)
+    tol = CARE_TOLERANCE_ULPS * jnp.finfo(A.dtype).eps
+
+    def step(state):
+        k, X, _, _ = state
+        K = Rinv @ B.T @ X
+        new = solve_lyapunov(A - B @ K, Q + K.T @ R @ K)
+        return k + 1, new, care_residual(A, B, Q, R, new), _relative_change(X, new)
+
+    def going(state):
+        # either test can stall above its floor where the other does not (measured on
+        # the example: the residual at 2e-12 for ltr_q = 1e12, the change at 6e-12 for
+        # 1e8); NaN compares False, so a diverged iterate stops at once
+        k, _, residual, change = state
+        return (k < iterations) & (residual > tol) & (change > tol)
+
+    inf = jnp.asarray(jnp.inf, A.dtype)
+    _, X, _, _ = jax.lax.while_loop(going, step, (0, jnp.zeros_like(A), inf, inf))
+    return X
+
+
+@_care.defjvp
+def _care_jvp(iterations, primals, tangents):
+    # implicit differentiation of the Riccati equation at its solution: one Lyapunov
+    # solve with the closed loop, so the derivative is exact whatever the iteration did
+    A, B, Q, R = primals
+    dA, dB, dQ, dR = tangents
+    X = _care(A, B, Q, R, iterations)
+    Rinv = jnp.linalg.inv(R)
+    dRinv = -Rinv @ dR @ Rinv
+    dS = dB @ Rinv @ B.T + B @ dRinv @ B.T + B @ Rinv @ dB.T
+    Acl = A - B @ Rinv @ B.T @ X
+    dX = solve_lyapunov(Acl, dA.T @ X + X @ dA - X @ dS @ X + dQ)
+    return X, dX
+
+
+def solve_care(
+    A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITERATIONS
+) -> tuple[Array, Array]:
+    """Stabilising solution ``X`` of ``A^T X + X A - X B R^-1 B^T X + Q = 0`` (the
+    continuous algebraic Riccati equation), and whether it converged.
+
+    Newton-Kleinman iteration from ``X0 = 0``, which needs ``A`` Hurwitz (true wherever
+    we call it: the error dynamics ``Abar``; from an unstable ``A`` it can converge to
+    a solution that is not the stabilising one). Each iteration is one Lyapunov solve;
+    it stops when :func:`care_residual`, or the largest relative change of an entry of
+    ``X``, is at most :data:`CARE_TOLERANCE_ULPS` ulps, or after ``iterations``. It has
+    converged if then :func:`care_residual` is
+    at most ``sqrt(eps)`` (a componentwise backward error of half the digits): on the
+    example's LTR equation up to ``ltr_q = 1e12`` (2e-12), not at ``1e14`` (0.9),
+    where scipy's Schur method still is (7e-7). The derivative is the implicit one (a Lyapunov solve
+    with the closed loop ``A - B R^-1 B^T X``), not that of the iteration.
+
+    Parameters
+    ----------
+    A, B
+        The system ``x' = A x + B u``; ``A`` Hurwitz.
+    Q, R
+        State and input weights (``Q`` positive semidefinite, ``R`` positive definite).
+    iterations
+        Newton-Kleinman iterations at most.
+
+    Returns
+    -------
+    X
+        The solution.
+    converged
+        ``True`` iff :func:`care_residual` is at most ``sqrt(eps)`` (``False`` for a
+        non-finite ``X``).
+    """
+    if iterations < 1:
+        raise ValueError(f"`iterations` must be at least 1, got {iterations}.")
+    X = _care(A, B, Q, R, iterations)
+    residual = jax.lax.stop_gradient(care_residual(A, B, Q, R, X))
+    return X, residual <= jnp.sqrt(jnp.finfo(X.dtype).eps)
 
 
 def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITERATIONS) -> Array:
-    """LQR gain ``K`` (``u = -K x``) for ``x' = A x + B u``, cost ``x'Qx + u'Ru``.
-
-    Newton-Kleinman iteration on the algebraic Riccati equation, from ``K0 = 0``; this
-    needs ``A`` Hurwitz (true wherever we call it: the error dynamics ``Abar``).
-    Each iteration is one Lyapunov solve; convergence is quadratic once the iterate is
-    near, after a phase in which the error about halves per iteration, about
-    ``log2`` of the gain's size (see :data:`NEWTON_ITERATIONS`). There is no
-    convergence test: a gain too large for the count comes back unconverged.
+    """LQR gain ``K`` (``u = -K x``) for ``x' = A x + B u``, cost ``x'Qx + u'Ru``:
+    ``R^-1 B^T X`` with ``X`` from :func:`solve_care` (which says whether it converged;
+    this gain does not).
 
     Parameters
     ----------
@@ -208,17 +317,10 @@ def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITER
     Q, R
         State and input weights (``Q`` positive semidefinite, ``R`` positive definite).
     iterations
-        Newton-Kleinman iterations (a fixed count, so the solve is traceable).
+        Newton-Kleinman iterations at most.
     """
-    Rinv = jnp.linalg.inv(R)
-
-    def newton(_, K):
-        X = solve_lyapunov(A - B @ K, Q + K.T @ R @ K)
-        return Rinv @ B.T @ X
-
-    K0 = jnp.zeros((B.shape[1], A.shape[0]), dtype=A.dtype)
-    # a fixed trip count, so reverse-mode differentiation goes through it
-    return jax.lax.fori_loop(0, iterations, newton, K0)
+    X, _ = solve_care(A, B, Q, R, iterations=iterations)
+    return jnp.linalg.solve(R, B.T @ X)
 
 
 def kalman_gain(
@@ -233,7 +335,7 @@ def kalman_gain(
     W, V
         Covariances of the process noise ``w`` and of the measurement noise ``v``.
     iterations
-        Newton-Kleinman iterations.
+        Newton-Kleinman iterations at most.
     """
     return lqr(A.T, C.T, W, V, iterations=iterations).T
 

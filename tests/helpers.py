@@ -444,8 +444,13 @@ BAD_DICTS = [
     ("lqr-R-zero", {"compensator": {"lqr_R": 0.0}}, "compensator.lqr_R", "> 0"),
     # its computed L has entries near 1e289 and eigenvalues to +9e144 (numpy); before
     # session 24 the unbalanced Lyapunov test passed it, and the observer check blamed
-    # observer.speed, a key the file never set
-    ("lqr-R-tiny", {"compensator": {"enabled": True, "lqr_R": 1e-300}}, "compensator", "L of (26) is not Hurwitz"),
+    # observer.speed, a key the file never set; since session 26 the LQR's Riccati
+    # solve is found not to converge, before L is tested
+    ("lqr-R-tiny", {"compensator": {"enabled": True, "lqr_R": 1e-300}}, "compensator", "did not converge"),
+    # Newton-Kleinman's small entries are wrong there (componentwise residual 0.9) while
+    # the residual relative to the largest term is 1e-16; before session 26 it passed
+    # as a solution and "L of (26) is not Hurwitz" was the verdict
+    ("ltr-q-huge", {"compensator": {"enabled": True, "ltr_q": 1e14}}, "compensator", "did not converge"),
     ("init-seed-huge", {"network": {"init_seed": 2**40}}, "network.init_seed", "2**31"),
 ]  # fmt: skip
 

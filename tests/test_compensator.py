@@ -57,6 +57,54 @@ def test_separation_principle(lqr_R, ltr_q):
     assert match_multisets(np.linalg.eigvals(L), expected) < 1e-7 * np.abs(expected).max()
 
 
+@pytest.mark.parametrize("ltr_q", [10.0, 1e8, 1e9, 1e12])
+def test_large_recovery_gain_L_is_hurwitz_by_its_separated_form(ltr_q):
+    # at ltr_q >= 1e8 the Lyapunov test of L itself fails on its scaling although both
+    # factors of the separated spectrum are stable (numpy's eig on each factor); the
+    # check now tests L in the coordinates (E, E - x_dc), where it is block triangular
+    comp = nj.design_compensator(
+        jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR),
+        lqr_Q=jnp.eye(3), lqr_R=1.0, ltr_q=ltr_q,
+    )  # fmt: skip
+    assert bool(comp.converged)
+    K, Lf = -np.asarray(comp.c_dc), np.asarray(comp.B_dc)
+    factors = (ABAR - np.outer(BBAR, K), ABAR - Lf @ CBAR)
+    assert all(np.max(np.linalg.eigvals(f).real) < 0 for f in factors)
+    L = nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), comp)
+    T = np.asarray(nj.separation_coordinates(L, 3))
+    np.testing.assert_allclose(T[:3, :3], factors[0], rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(T[3:, 3:], factors[1], rtol=1e-13, atol=1e-13 * np.abs(Lf).max())
+    assert np.max(np.abs(T[3:, :3])) <= 1e-15 * np.abs(Lf).max()
+    assert bool(nj.is_hurwitz(jnp.asarray(T)))
+    s = paper_scenario(compensator={"ltr_q": ltr_q})
+    verdicts = {
+        m.split(":")[0] + m.split(":")[1][:6]: bool(ok)
+        for ok, m in nj.design_of(s, checks=False).checks()
+    }
+    assert verdicts["compensator L of "] is True
+
+
+def test_separation_coordinates_is_a_similarity():
+    # any L of the right size: the same spectrum as numpy's eig of L; shapes checked
+    rng = np.random.default_rng(3)
+    L = rng.standard_normal((8, 8))
+    T = np.asarray(nj.separation_coordinates(jnp.asarray(L), 4))
+    assert match_multisets(np.linalg.eigvals(T), np.linalg.eigvals(L)) < 1e-12
+    with pytest.raises(ValueError, match="`L` must have shape"):
+        nj.separation_coordinates(jnp.asarray(L), 3)
+
+
+def test_riccati_that_did_not_converge_is_a_design_failure():
+    # the compensator's Riccati verdict is a design check, keyed "compensator"
+    s = paper_scenario(compensator={"ltr_q": 1e14})
+    failed = [m for ok, m in nj.design_of(s, checks=False).checks() if not bool(ok)]
+    assert failed and failed[0].startswith("compensator: the LQR or LTR Riccati equation")
+    explicit = nj.Compensator(
+        A_dc=jnp.eye(1), B_dc=jnp.ones((1, 2)), c_dc=jnp.ones(1), d_dc=jnp.zeros(2)
+    )
+    assert explicit.converged is None
+
+
 def test_loop_uses_the_designed_compensator():
     # the scenario keys reach the design: eig of the loop's L = LQR poles U LTR poles
     s = paper_scenario(compensator={"lqr_R": 0.5, "ltr_q": 4.0})

@@ -6,12 +6,13 @@ Independent sources: scipy.signal (ss2tf, freqresp by hand), scipy.linalg
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
 import scipy.signal
-from helpers import match_multisets
+from helpers import central_fd_richardson, match_multisets
 
 import nmp_jax as nj
 
@@ -127,19 +128,102 @@ def test_kalman_gain_is_dual_of_care(n, p):
     assert np.all(np.linalg.eigvals(A - L @ C).real < 0)
 
 
-@pytest.mark.parametrize("ltr_q", [1e6, 1e9, 1e12])
-def test_kalman_gain_of_a_large_recovery_gain_converges(ltr_q):
-    # the LTR noise I + q^2 bbar bbar^T of the example's compensator: from K0 = 0 the
-    # Newton-Kleinman error halves per step before it falls quadratically, and 40
-    # iterations left the gain at q = 1e9 0.2 % off and at 1e12 213 % off, silently
-    # (found by a review); against scipy's Riccati solver
+def _example_error_dynamics():
     loop = nj.build(nj.Scenario())
-    Abar, bbar, Cbar = (np.asarray(x) for x in (loop.reference.Abar, loop.reference.bbar,
-                                                loop.reference.Cbar))  # fmt: skip
+    return tuple(np.asarray(x) for x in (loop.reference.Abar, loop.reference.bbar,
+                                         loop.reference.Cbar))  # fmt: skip
+
+
+def _numpy_care_residuals(A, B, Q, R, X):
+    # the residual recomputed in NumPy, relative to the largest term and componentwise
+    S = B @ np.linalg.solve(R, B.T)
+    terms = (A.T @ X, X @ A, -X @ S @ X, Q)
+    res = sum(terms)
+    bound = abs(A.T) @ abs(X) + abs(X) @ abs(A) + abs(X) @ abs(S) @ abs(X) + abs(Q)
+    normwise = np.max(np.abs(res)) / sum(np.max(np.abs(t)) for t in terms)
+    return normwise, np.max(np.abs(res) / bound)
+
+
+@pytest.mark.parametrize("ltr_q", [10.0, 1e6, 1e9, 1e12, 1e14, 1e16])
+def test_kalman_gain_of_a_large_recovery_gain(ltr_q):
+    # the LTR noise I + q^2 bbar bbar^T of the example's compensator. From X0 = 0 the
+    # Newton-Kleinman error halves per step, longest in the small entries (64 steps at
+    # q = 1e9): a fixed 40 left the gain at q = 1e9 0.2 % off and at 1e12 213 % off,
+    # silently (found by a review). Against scipy's Riccati solver (a Schur method) and
+    # the componentwise residual recomputed in NumPy. From 1e14 on,
+    # Newton-Kleinman's small entries are wrong (the (3, 3) entry 5.8 against 0.36)
+    # though the residual relative to the largest term is 1e-16: reported as such
+    Abar, bbar, Cbar = _example_error_dynamics()
     W = np.eye(3) + ltr_q**2 * np.outer(bbar, bbar)
-    L = np.asarray(nj.kalman_gain(jnp.asarray(Abar), jnp.asarray(Cbar), jnp.asarray(W), jnp.eye(2)))
-    Lref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, W, np.eye(2)) @ Cbar.T
-    assert np.max(np.abs(L - Lref)) <= 1e-8 * np.max(np.abs(Lref))
+    Y, ok = nj.solve_care(jnp.asarray(Abar.T), jnp.asarray(Cbar.T), jnp.asarray(W), jnp.eye(2))
+    Y = np.asarray(Y)
+    normwise, componentwise = _numpy_care_residuals(Abar.T, Cbar.T, W, np.eye(2), Y)
+    assert normwise <= 1e-15
+    Yref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, W, np.eye(2))
+    normwise_error = np.max(np.abs(Y - Yref)) / np.max(np.abs(Yref))
+    if ltr_q <= 1e12:
+        assert bool(ok)
+        assert componentwise <= 1e-11
+        # the small entries are ill-conditioned: scipy's, whose componentwise residual
+        # is 1e-13 (1e6) to 4e-8 (1e12), differ from these by up to 0.2 at 1e9
+        assert normwise_error <= 1e-9
+        if ltr_q <= 1e3:
+            np.testing.assert_allclose(Y, Yref, rtol=1e-12)
+        L = nj.kalman_gain(jnp.asarray(Abar), jnp.asarray(Cbar), jnp.asarray(W), jnp.eye(2))
+        np.testing.assert_allclose(np.asarray(L), Y @ Cbar.T, rtol=1e-14)
+    else:
+        assert not bool(ok)
+        assert componentwise > 0.1
+
+
+def test_solve_care_reports_what_did_not_converge():
+    # converged needs both: X stopped changing, and the componentwise residual is
+    # within sqrt(eps). Refused: a gain too large for NEWTON_ITERATIONS (q = 1e28), a
+    # cut-off iteration whose residual relative to the largest term passes, a NaN
+    Abar, bbar, Cbar = _example_error_dynamics()
+    A, B = jnp.asarray(Abar.T), jnp.asarray(Cbar.T)
+    W = np.eye(3) + 1e56 * np.outer(bbar, bbar)
+    _, ok = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2))
+    assert not bool(ok)
+    W = np.eye(3) + 1e18 * np.outer(bbar, bbar)
+    X55, ok = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2), iterations=55)
+    assert not bool(ok)
+    normwise, componentwise = _numpy_care_residuals(Abar.T, Cbar.T, W, np.eye(2), np.asarray(X55))
+    assert normwise < 1e-12 and componentwise > 1e-3
+    X, ok = nj.solve_care(A, B, jnp.eye(3), jnp.eye(2), iterations=12)
+    assert bool(ok)  # 12 are enough for the example's filter equation with W = I
+    Xref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, np.eye(3), np.eye(2))
+    np.testing.assert_allclose(np.asarray(X), Xref, rtol=1e-12, atol=1e-14)
+    _, ok = nj.solve_care(A, B, jnp.full((3, 3), jnp.nan), jnp.eye(2))
+    assert not bool(ok)
+    with pytest.raises(ValueError, match="`iterations`"):
+        nj.solve_care(A, B, jnp.eye(3), jnp.eye(2), iterations=0)
+
+
+@pytest.mark.parametrize("n,m", [(3, 1), (4, 2)])
+def test_solve_care_derivative_is_the_implicit_one(n, m):
+    # the derivative of the solution, not of the iteration: both modes against
+    # Richardson differences, in every argument at once along a random direction
+    rng = np.random.default_rng(5 * n + m)
+    A, B = _stable(rng, n, margin=0.3), rng.standard_normal((n, m))
+    Q, R = _spd(rng, n), _spd(rng, m)
+    dA, dB = rng.standard_normal((n, n)), rng.standard_normal((n, m))
+    dQ, dR = _spd(rng, n) - n * np.eye(n), _spd(rng, m) - m * np.eye(m)
+    dQ, dR = 0.5 * (dQ + dQ.T), 0.5 * (dR + dR.T)
+
+    def X_of(h):
+        X, _ = nj.solve_care(A + h * dA, B + h * dB, Q + h * dQ, R + h * dR)
+        return X
+
+    def X_scipy(h):
+        return scipy.linalg.solve_continuous_are(A + h * dA, B + h * dB, Q + h * dQ, R + h * dR)
+
+    fd = central_fd_richardson(X_scipy, 0.0, 1e-3)
+    fwd = np.asarray(jax.jacfwd(X_of)(0.0))
+    rev = np.asarray(jax.jacrev(X_of)(0.0))
+    scale = np.max(np.abs(fd))
+    assert np.max(np.abs(fwd - fd)) <= 1e-7 * scale
+    np.testing.assert_allclose(rev, fwd, rtol=1e-12, atol=1e-12 * scale)
 
 
 def test_tf_to_ss_leading_zeros():
