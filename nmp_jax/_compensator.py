@@ -62,7 +62,9 @@ def design_compensator(
     - LTR (Doyle-Stein): a Kalman filter with process noise ``I + ltr_q^2 bbar bbar^T``
       and unit measurement noise; large ``ltr_q`` recovers the LQR loop at the input.
 
-    So ``A_dc = Abar - bbar K - Lf Cbar``, ``B_dc = Lf``, ``c_dc = -K``, ``d_dc = 0``.
+    So ``A_dc = Abar - bbar K - Lf Cbar``, ``B_dc = Lf``, ``c_dc = -K``, ``d_dc = 0``,
+    and ``converged`` holds both Riccati solves' verdicts (:func:`~nmp_jax.solve_care`),
+    which :meth:`~nmp_jax.Design.checks` reports.
 
     Parameters
     ----------
