@@ -25,6 +25,7 @@ from ._design import LinearController as LinearController
 from ._design import ReferenceModel as ReferenceModel
 from ._design import reference_model as reference_model
 from ._disturbance import Disturbance as Disturbance
+from ._linear import care_converged as care_converged
 from ._linear import care_residual as care_residual
 from ._linear import is_hurwitz as is_hurwitz
 from ._linear import kalman_gain as kalman_gain

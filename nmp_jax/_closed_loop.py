@@ -24,7 +24,7 @@ from ._design import DesignModel, LinearController, ReferenceModel, reference_mo
 from ._disturbance import Disturbance
 from ._fields import require_instance, stack_scalars, static_problem
 from ._linear import (
-    NEWTON_ITERATIONS,
+    care_converged,
     is_hurwitz,
     is_positive_definite,
     observer_gain_scaled_poles,
@@ -179,21 +179,22 @@ class Design(eqx.Module):
             ),
             (is_positive_definite(self.Q), "lyapunov: Q is not positive definite"),
         ]
-        if self.compensator is not None and self.compensator.converged is not None:
+        if self.compensator is not None:
             checks.append(
                 (
-                    self.compensator.converged,
+                    care_converged(self.compensator.riccati_residual),
                     "compensator: the LQR or LTR Riccati equation did not converge "
-                    f"(Newton-Kleinman, {NEWTON_ITERATIONS} iterations); lqr_R, lqr_Q "
-                    "or ltr_q is too extreme",
+                    "(componentwise residual above sqrt(eps), or not the stabilising "
+                    "solution); lqr_R, lqr_Q or ltr_q is too extreme",
                 )
             )
-        if self.compensator is not None:
-            # before the observer check: the observer is designed from L
+            # before the observer check: the observer is designed from L. Either form's
+            # Lyapunov test is a certificate; each fails on a scaling the other has not
             L, n = self.observer.A, self.reference.Abar.shape[0]
+            L_ok = is_hurwitz(L)
             if self.compensator.order == n:
-                L = separation_coordinates(L, n)
-            checks.append((is_hurwitz(L), "compensator: L of (26) is not Hurwitz"))
+                L_ok = L_ok | is_hurwitz(separation_coordinates(L, n))
+            checks.append((L_ok, "compensator: L of (26) is not Hurwitz"))
         checks.append(
             (
                 is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),

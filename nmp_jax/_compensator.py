@@ -23,16 +23,17 @@ class Compensator(eqx.Module):
         The compensator's state matrix and its input matrix from ``z``.
     c_dc, d_dc
         Its output row and direct term, ``u_dc = c_dc^T x_dc + d_dc z``.
-    converged
-        From :func:`design_compensator`: whether both Riccati solves converged (a
-        design check); ``None`` for a compensator given by its matrices.
+    riccati_residual
+        From :func:`design_compensator`: the larger residual of its two Riccati solves
+        (:func:`~nmp_jax.solve_care`; a design check); 0 for a compensator given by
+        its matrices. A number, not a flag, so that designs stay trees of floats.
     """
 
     A_dc: Array
     B_dc: Array
     c_dc: Array
     d_dc: Array
-    converged: Array | None = None
+    riccati_residual: Array = eqx.field(default=0.0, converter=jnp.asarray)
 
     @property
     def order(self) -> int:
@@ -63,8 +64,8 @@ def design_compensator(
       and unit measurement noise; large ``ltr_q`` recovers the LQR loop at the input.
 
     So ``A_dc = Abar - bbar K - Lf Cbar``, ``B_dc = Lf``, ``c_dc = -K``, ``d_dc = 0``,
-    and ``converged`` holds both Riccati solves' verdicts (:func:`~nmp_jax.solve_care`),
-    which :meth:`~nmp_jax.Design.checks` reports.
+    and ``riccati_residual`` the larger residual of the two Riccati solves
+    (:func:`~nmp_jax.solve_care`), which :meth:`~nmp_jax.Design.checks` tests.
 
     Parameters
     ----------
@@ -77,15 +78,19 @@ def design_compensator(
     """
     n, p = Abar.shape[0], Cbar.shape[0]
     R = jnp.reshape(jnp.asarray(lqr_R, Abar.dtype), (1, 1))
-    X, lqr_ok = solve_care(Abar, bbar[:, None], lqr_Q, R)
+    X, lqr_residual = solve_care(Abar, bbar[:, None], lqr_Q, R)
     K = bbar @ X / R[0, 0]
     W = jnp.eye(n, dtype=Abar.dtype) + jnp.asarray(ltr_q, Abar.dtype) ** 2 * jnp.outer(bbar, bbar)
     # the filter Riccati equation is the dual one; unit measurement noise, so Lf = Y Cbar^T
-    Y, ltr_ok = solve_care(Abar.T, Cbar.T, W, jnp.eye(p, dtype=Abar.dtype))
+    Y, ltr_residual = solve_care(Abar.T, Cbar.T, W, jnp.eye(p, dtype=Abar.dtype))
     Lf = Y @ Cbar.T
     A_dc = Abar - jnp.outer(bbar, K) - Lf @ Cbar
     return Compensator(
-        A_dc=A_dc, B_dc=Lf, c_dc=-K, d_dc=jnp.zeros(p, Abar.dtype), converged=lqr_ok & ltr_ok
+        A_dc=A_dc,
+        B_dc=Lf,
+        c_dc=-K,
+        d_dc=jnp.zeros(p, Abar.dtype),
+        riccati_residual=jnp.maximum(lqr_residual, ltr_residual),
     )
 
 
@@ -118,7 +123,9 @@ def separation_coordinates(L: Array, n: int) -> Array:
     triangular, with ``Abar - bbar K`` and ``Abar - Lf Cbar`` on its diagonal (the
     separation principle). At a large ``ltr_q`` the Lyapunov test of ``L`` itself
     fails on its scaling (from ``ltr_q = 1e8`` on the example, with both factors
-    stable); of this form it does not.
+    stable); of this form it does not. For other compensators the form can be the
+    worse scaled one (a state ``x_dc`` scaled by 1e-4), so the check accepts ``L`` if
+    either form passes: each passing test is a certificate of its own.
 
     Parameters
     ----------

@@ -186,8 +186,8 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
 
 #: Newton-Kleinman iterations of :func:`solve_care` at most. From ``X0 = 0`` the error
 #: about halves per iteration until it is near, in the small entries of ``X`` for
-#: longest: on the example's LTR equation it stops after 11 iterations at
-#: ``ltr_q = 10``, 64 at ``1e9`` and 83 at ``1e12`` (measured; session 26).
+#: longest: on the example's LTR equation it takes 12 Lyapunov solves at
+#: ``ltr_q = 10``, 65 at ``1e9`` and 84 at ``1e12`` (measured; session 26).
 NEWTON_ITERATIONS = 200
 
 #: :func:`solve_care` stops when :func:`care_residual` is at most this many ulps, or
@@ -201,7 +201,8 @@ def care_residual(A: Array, B: Array, Q: Array, R: Array, X: Array) -> Array:
     ``S = B R^-1 B^T``: the largest ``|residual|_ij`` over
     ``(|A^T| |X| + |X| |A| + |X| |S| |X| + |Q|)_ij``, the bound of its rounding errors.
 
-    About 1 ulp at a solution and 1 far from it, NaN for a non-finite ``X``; unchanged
+    About 1 ulp at a solution and 1 far from it, NaN for a non-finite ``X`` (or one
+    whose products overflow); unchanged
     by a diagonal scaling of the states, so it sees the small entries of ``X`` too. (A
     residual relative to the largest term did not: at ``ltr_q = 1e14`` on the example it
     was 1e-16 for an ``X`` whose ``(3, 3)`` entry was 5.8 against 0.36.)
@@ -229,24 +230,34 @@ def _relative_change(old: Array, new: Array) -> Array:
 @functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
 def _care(A: Array, B: Array, Q: Array, R: Array, iterations: int) -> Array:
     Rinv = jnp.linalg.inv(R)
-    tol = CARE_TOLERANCE_ULPS * jnp.finfo(A.dtype).eps
+    eps = jnp.finfo(A.dtype).eps
+    tol = CARE_TOLERANCE_ULPS * eps
+
+    def newton(X):
+        K = Rinv @ B.T @ X
+        return solve_lyapunov(A - B @ K, Q + K.T @ R @ K)
 
     def step(state):
-        k, X, _, _ = state
-        K = Rinv @ B.T @ X
-        new = solve_lyapunov(A - B @ K, Q + K.T @ R @ K)
-        return k + 1, new, care_residual(A, B, Q, R, new), _relative_change(X, new)
+        k, X, residual, _, _ = state
+        new = newton(X)
+        return k + 1, new, care_residual(A, B, Q, R, new), _relative_change(X, new), residual
 
     def going(state):
         # either test can stall above its floor where the other does not (measured on
         # the example: the residual at 2e-12 for ltr_q = 1e12, the change at 6e-12 for
-        # 1e8); NaN compares False, so a diverged iterate stops at once
-        k, _, residual, change = state
-        return (k < iterations) & (residual > tol) & (change > tol)
+        # 1e8), and both can (a review's random badly scaled problems: the residual at
+        # 1e-10, against 0.34 ms for 20 iterations, 2.8 ms for 200), so a residual
+        # within sqrt(eps) that no longer halves stops it too. NaN compares False: a
+        # diverged iterate stops at once
+        k, _, residual, change, previous = state
+        stalled = (residual <= jnp.sqrt(eps)) & (residual > 0.5 * previous)
+        return (k < iterations) & (residual > tol) & (change > tol) & ~stalled
 
     inf = jnp.asarray(jnp.inf, A.dtype)
-    _, X, _, _ = jax.lax.while_loop(going, step, (0, jnp.zeros_like(A), inf, inf))
-    return X
+    _, X, _, _, _ = jax.lax.while_loop(going, step, (0, jnp.zeros_like(A), inf, inf, inf))
+    # one more: the residual test can pass an iterate one quadratic step from roundoff
+    # (the example's LQR: 9.5e-15 from scipy's after 7 iterations, 6.7e-16 after 8)
+    return newton(X)
 
 
 @_care.defjvp
@@ -268,18 +279,21 @@ def solve_care(
     A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITERATIONS
 ) -> tuple[Array, Array]:
     """Stabilising solution ``X`` of ``A^T X + X A - X B R^-1 B^T X + Q = 0`` (the
-    continuous algebraic Riccati equation), and whether it converged.
+    continuous algebraic Riccati equation), and its residual.
 
     Newton-Kleinman iteration from ``X0 = 0``, which needs ``A`` Hurwitz (true wherever
     we call it: the error dynamics ``Abar``; from an unstable ``A`` it can converge to
-    a solution that is not the stabilising one). Each iteration is one Lyapunov solve;
+    another root, whose residual is then ``inf``). Each iteration is one Lyapunov solve;
     it stops when :func:`care_residual`, or the largest relative change of an entry of
-    ``X``, is at most :data:`CARE_TOLERANCE_ULPS` ulps, or after ``iterations``. It has
-    converged if then :func:`care_residual` is
-    at most ``sqrt(eps)`` (a componentwise backward error of half the digits): on the
-    example's LTR equation up to ``ltr_q = 1e12`` (2e-12), not at ``1e14`` (0.9),
-    where scipy's Schur method still is (7e-7). The derivative is the implicit one (a Lyapunov solve
-    with the closed loop ``A - B R^-1 B^T X``), not that of the iteration.
+    ``X``, is at most :data:`CARE_TOLERANCE_ULPS` ulps, when a residual within
+    ``sqrt(eps)`` no longer halves, or after ``iterations``; then it takes one more.
+    The solution has converged if :func:`care_residual` is at most ``sqrt(eps)`` (a
+    componentwise backward error of half the digits; :func:`care_converged`) and
+    ``A - B R^-1 B^T X`` is Hurwitz: on the example's LTR equation up to
+    ``ltr_q = 5e12`` (residual 7e-16), not from ``1e13`` (6e-8; at ``1e14`` 0.7, where
+    scipy's Schur method's is 7e-7). ``Q`` and ``R`` are read by their symmetric parts. The
+    derivative is the implicit one (a Lyapunov solve with the closed loop), not that of
+    the iteration.
 
     Parameters
     ----------
@@ -294,15 +308,33 @@ def solve_care(
     -------
     X
         The solution.
-    converged
-        ``True`` iff :func:`care_residual` is at most ``sqrt(eps)`` (``False`` for a
-        non-finite ``X``).
+    residual
+        Its :func:`care_residual` (no gradient), or ``inf`` if ``A - B R^-1 B^T X`` is
+        not Hurwitz; :func:`care_converged` of it says whether it converged.
     """
     if iterations < 1:
         raise ValueError(f"`iterations` must be at least 1, got {iterations}.")
+    # the iteration reads the symmetric parts alone (the Lyapunov solve symmetrises), so
+    # the residual must too: the loader takes an lqr_Q symmetric to 1e-5
+    Q, R = 0.5 * (Q + Q.T), 0.5 * (R + R.T)
     X = _care(A, B, Q, R, iterations)
     residual = jax.lax.stop_gradient(care_residual(A, B, Q, R, X))
-    return X, residual <= jnp.sqrt(jnp.finfo(X.dtype).eps)
+    closed_loop = A - B @ jnp.linalg.solve(R, B.T @ X)
+    # another root of the equation, not the stabilising one (from an unstable A)
+    return X, jnp.where(is_hurwitz(closed_loop), residual, jnp.inf)
+
+
+def care_converged(residual: Array) -> Array:
+    """Whether a :func:`care_residual` is small enough for a solution: at most
+    ``sqrt(eps)`` of its dtype (``False`` for NaN).
+
+    Parameters
+    ----------
+    residual
+        The residual, as :func:`solve_care` returns it.
+    """
+    residual = jnp.asarray(residual)
+    return residual <= jnp.sqrt(jnp.finfo(residual.dtype).eps)
 
 
 def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITERATIONS) -> Array:
@@ -320,7 +352,7 @@ def lqr(A: Array, B: Array, Q: Array, R: Array, *, iterations: int = NEWTON_ITER
         Newton-Kleinman iterations at most.
     """
     X, _ = solve_care(A, B, Q, R, iterations=iterations)
-    return jnp.linalg.solve(R, B.T @ X)
+    return jnp.linalg.solve(0.5 * (R + R.T), B.T @ X)
 
 
 def kalman_gain(

@@ -447,7 +447,7 @@ BAD_DICTS = [
     # observer.speed, a key the file never set; since session 26 the LQR's Riccati
     # solve is found not to converge, before L is tested
     ("lqr-R-tiny", {"compensator": {"enabled": True, "lqr_R": 1e-300}}, "compensator", "did not converge"),
-    # Newton-Kleinman's small entries are wrong there (componentwise residual 0.9) while
+    # Newton-Kleinman's small entries are wrong there (componentwise residual 0.7) while
     # the residual relative to the largest term is 1e-16; before session 26 it passed
     # as a solution and "L of (26) is not Hurwitz" was the verdict
     ("ltr-q-huge", {"compensator": {"enabled": True, "ltr_q": 1e14}}, "compensator", "did not converge"),

@@ -66,7 +66,7 @@ def test_large_recovery_gain_L_is_hurwitz_by_its_separated_form(ltr_q):
         jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR),
         lqr_Q=jnp.eye(3), lqr_R=1.0, ltr_q=ltr_q,
     )  # fmt: skip
-    assert bool(comp.converged)
+    assert bool(nj.care_converged(comp.riccati_residual))
     K, Lf = -np.asarray(comp.c_dc), np.asarray(comp.B_dc)
     factors = (ABAR - np.outer(BBAR, K), ABAR - Lf @ CBAR)
     assert all(np.max(np.linalg.eigvals(f).real) < 0 for f in factors)
@@ -99,10 +99,37 @@ def test_riccati_that_did_not_converge_is_a_design_failure():
     s = paper_scenario(compensator={"ltr_q": 1e14})
     failed = [m for ok, m in nj.design_of(s, checks=False).checks() if not bool(ok)]
     assert failed and failed[0].startswith("compensator: the LQR or LTR Riccati equation")
+    # a number, not a flag, so that designs stay trees of floats (a bool field broke
+    # jax.grad and tree arithmetic over designs, and lax.cond of designed and explicit)
+    designed = nj.design_of(paper_scenario(), checks=False).compensator
     explicit = nj.Compensator(
-        A_dc=jnp.eye(1), B_dc=jnp.ones((1, 2)), c_dc=jnp.ones(1), d_dc=jnp.zeros(2)
+        A_dc=designed.A_dc, B_dc=designed.B_dc, c_dc=designed.c_dc, d_dc=designed.d_dc
     )
-    assert explicit.converged is None
+    assert float(explicit.riccati_residual) == 0.0
+    assert jax.tree.structure(explicit) == jax.tree.structure(designed)
+    g = jax.grad(lambda c: jnp.sum(c.A_dc**2))(designed)
+    np.testing.assert_allclose(np.asarray(g.A_dc), 2 * np.asarray(designed.A_dc), rtol=1e-15)
+
+
+def test_L_check_takes_either_coordinates():
+    # the separated form is the better scaled one for the observer-based compensator
+    # at a large ltr_q (above); for the same compensator with its state x_dc scaled by
+    # 1e-6 (the same transfer function, L's eigenvalues unchanged) it is the worse one,
+    # and the first version of this check refused it (found by a review)
+    designed = nj.design_compensator(
+        jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR),
+        lqr_Q=jnp.eye(3), lqr_R=1.0, ltr_q=10.0,
+    )  # fmt: skip
+    s = 1e-6
+    scaled = nj.Compensator(
+        A_dc=designed.A_dc, B_dc=designed.B_dc * s, c_dc=designed.c_dc / s, d_dc=designed.d_dc
+    )
+    L = nj.augmented_error_matrix(jnp.asarray(ABAR), jnp.asarray(BBAR), jnp.asarray(CBAR), scaled)
+    assert np.max(np.linalg.eigvals(np.asarray(L)).real) < 0
+    assert not bool(nj.is_hurwitz(nj.separation_coordinates(L, 3)))
+    loop = nj.build(nj.Scenario())
+    d = nj.design(model=loop.model, controller=loop.controller, compensator=scaled, checks=False)
+    assert all(bool(ok) for ok, _ in d.checks())
 
 
 def test_loop_uses_the_designed_compensator():

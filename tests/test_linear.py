@@ -155,8 +155,10 @@ def test_kalman_gain_of_a_large_recovery_gain(ltr_q):
     # though the residual relative to the largest term is 1e-16: reported as such
     Abar, bbar, Cbar = _example_error_dynamics()
     W = np.eye(3) + ltr_q**2 * np.outer(bbar, bbar)
-    Y, ok = nj.solve_care(jnp.asarray(Abar.T), jnp.asarray(Cbar.T), jnp.asarray(W), jnp.eye(2))
-    Y = np.asarray(Y)
+    Y, residual = nj.solve_care(
+        jnp.asarray(Abar.T), jnp.asarray(Cbar.T), jnp.asarray(W), jnp.eye(2)
+    )
+    Y, ok = np.asarray(Y), nj.care_converged(residual)
     normwise, componentwise = _numpy_care_residuals(Abar.T, Cbar.T, W, np.eye(2), Y)
     assert normwise <= 1e-15
     Yref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, W, np.eye(2))
@@ -183,19 +185,34 @@ def test_solve_care_reports_what_did_not_converge():
     Abar, bbar, Cbar = _example_error_dynamics()
     A, B = jnp.asarray(Abar.T), jnp.asarray(Cbar.T)
     W = np.eye(3) + 1e56 * np.outer(bbar, bbar)
-    _, ok = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2))
-    assert not bool(ok)
+    _, residual = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2))
+    assert not bool(nj.care_converged(residual))
     W = np.eye(3) + 1e18 * np.outer(bbar, bbar)
-    X55, ok = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2), iterations=55)
-    assert not bool(ok)
+    X55, residual = nj.solve_care(A, B, jnp.asarray(W), jnp.eye(2), iterations=55)
+    assert not bool(nj.care_converged(residual))
     normwise, componentwise = _numpy_care_residuals(Abar.T, Cbar.T, W, np.eye(2), np.asarray(X55))
     assert normwise < 1e-12 and componentwise > 1e-3
-    X, ok = nj.solve_care(A, B, jnp.eye(3), jnp.eye(2), iterations=12)
-    assert bool(ok)  # 12 are enough for the example's filter equation with W = I
+    X, residual = nj.solve_care(A, B, jnp.eye(3), jnp.eye(2), iterations=12)
+    assert bool(
+        nj.care_converged(residual)
+    )  # 12 are enough for the example's filter equation with W = I
     Xref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, np.eye(3), np.eye(2))
     np.testing.assert_allclose(np.asarray(X), Xref, rtol=1e-12, atol=1e-14)
-    _, ok = nj.solve_care(A, B, jnp.full((3, 3), jnp.nan), jnp.eye(2))
-    assert not bool(ok)
+    _, residual = nj.solve_care(A, B, jnp.full((3, 3), jnp.nan), jnp.eye(2))
+    assert not bool(nj.care_converged(residual))
+    # from an unstable A the iteration converges to another root (found by a review):
+    # its residual is 1e-16, and it is not scipy's stabilising solution
+    X, residual = nj.solve_care(-A, B, jnp.eye(3), jnp.eye(2))
+    Xref = scipy.linalg.solve_continuous_are(-Abar.T, Cbar.T, np.eye(3), np.eye(2))
+    assert _numpy_care_residuals(-Abar.T, Cbar.T, np.eye(3), np.eye(2), np.asarray(X))[1] < 1e-14
+    assert np.max(np.abs(np.asarray(X) - Xref)) > 0.1 and float(residual) == np.inf
+    # the iteration reads the symmetric part of Q: so does the residual (an lqr_Q that
+    # the loader takes as symmetric, to 1e-5, was refused as not converging)
+    Q = np.eye(3) + 1e-6 * np.triu(np.ones((3, 3)), 1)
+    X, residual = nj.solve_care(A, B, jnp.asarray(Q), jnp.eye(2))
+    assert bool(nj.care_converged(residual))
+    Xref = scipy.linalg.solve_continuous_are(Abar.T, Cbar.T, 0.5 * (Q + Q.T), np.eye(2))
+    np.testing.assert_allclose(np.asarray(X), Xref, rtol=1e-12, atol=1e-14)
     with pytest.raises(ValueError, match="`iterations`"):
         nj.solve_care(A, B, jnp.eye(3), jnp.eye(2), iterations=0)
 
