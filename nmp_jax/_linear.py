@@ -202,10 +202,10 @@ def care_residual(A: Array, B: Array, Q: Array, R: Array, X: Array) -> Array:
     ``(|A^T| |X| + |X| |A| + |X| |S| |X| + |Q|)_ij``, the bound of its rounding errors.
 
     About 1 ulp at a solution and 1 far from it, NaN for a non-finite ``X`` (or one
-    whose products overflow); unchanged
-    by a diagonal scaling of the states, so it sees the small entries of ``X`` too. (A
-    residual relative to the largest term did not: at ``ltr_q = 1e14`` on the example it
-    was 1e-16 for an ``X`` whose ``(3, 3)`` entry was 5.8 against 0.36.)
+    whose products overflow); unchanged by a diagonal scaling of the states, so it sees
+    the small entries of ``X`` too. (A residual relative to the largest term does not:
+    at ``ltr_q = 1e14`` on the example it is 1e-16 for an ``X`` whose ``(3, 3)`` entry
+    is 2.1 against 0.36; this one is 0.7.)
 
     Parameters
     ----------
@@ -291,9 +291,9 @@ def solve_care(
     componentwise backward error of half the digits; :func:`care_converged`) and
     ``A - B R^-1 B^T X`` is Hurwitz: on the example's LTR equation up to
     ``ltr_q = 5e12`` (residual 7e-16), not from ``1e13`` (6e-8; at ``1e14`` 0.7, where
-    scipy's Schur method's is 7e-7). ``Q`` and ``R`` are read by their symmetric parts. The
-    derivative is the implicit one (a Lyapunov solve with the closed loop), not that of
-    the iteration.
+    scipy's Schur method's is 7e-7). ``Q`` and ``R`` are read by their symmetric
+    parts. The derivative is the implicit one (a Lyapunov solve with the closed loop),
+    not that of the iteration.
 
     Parameters
     ----------

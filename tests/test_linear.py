@@ -151,7 +151,7 @@ def test_kalman_gain_of_a_large_recovery_gain(ltr_q):
     # q = 1e9): a fixed 40 left the gain at q = 1e9 0.2 % off and at 1e12 213 % off,
     # silently (found by a review). Against scipy's Riccati solver (a Schur method) and
     # the componentwise residual recomputed in NumPy. From 1e14 on,
-    # Newton-Kleinman's small entries are wrong (the (3, 3) entry 5.8 against 0.36)
+    # Newton-Kleinman's small entries are wrong (the (3, 3) entry 2.1 against 0.36)
     # though the residual relative to the largest term is 1e-16: reported as such
     Abar, bbar, Cbar = _example_error_dynamics()
     W = np.eye(3) + ltr_q**2 * np.outer(bbar, bbar)
