@@ -1128,8 +1128,7 @@ def validate(scenario: Scenario) -> None:
     """Check a scenario eagerly, raising :class:`ScenarioError` naming keys: its values
     and structure (:func:`check_concrete`, as :func:`run` does), and the design
     conditions: Abar Hurwitz (the controller stabilises the design model), ``Q``
-    positive definite, with the compensator its Riccati solves converged and ``L``
-    Hurwitz, the observer poles placed as asked, and ``A - K C`` Hurwitz.
+    positive definite, ``A - K C`` Hurwitz, and with the compensator ``L`` Hurwitz.
 
     Parameters
     ----------
