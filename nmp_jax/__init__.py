@@ -34,7 +34,6 @@ from ._linear import observer_gain_scaled_poles as observer_gain_scaled_poles
 from ._linear import solve_care as solve_care
 from ._linear import solve_lyapunov as solve_lyapunov
 from ._linear import solve_sylvester as solve_sylvester
-from ._linear import spectrum_mismatch as spectrum_mismatch
 from ._linear import transfer_function_to_ss as transfer_function_to_ss
 from ._metrics import run_metrics as run_metrics
 from ._metrics import tracking_max as tracking_max

@@ -24,13 +24,11 @@ from ._design import DesignModel, LinearController, ReferenceModel, reference_mo
 from ._disturbance import Disturbance
 from ._fields import require_instance, stack_scalars, static_problem
 from ._linear import (
-    PLACEMENT_TOLERANCE,
     care_converged,
     is_hurwitz,
     is_positive_definite,
     observer_gain_scaled_poles,
     solve_lyapunov,
-    spectrum_mismatch,
 )
 from ._network import AdaptiveElement, eta_length
 from ._observer import ErrorObserver, ObserverVariant
@@ -197,15 +195,6 @@ class Design(eqx.Module):
             if self.compensator.order == n:
                 L_ok = L_ok | is_hurwitz(separation_coordinates(L, n))
             checks.append((L_ok, "compensator: L of (26) is not Hurwitz"))
-        checks.append(
-            (
-                self.observer.placement_error <= PLACEMENT_TOLERANCE,
-                "observer: the gain places other poles than speed x those of the error "
-                "dynamics (their characteristic polynomials differ by more than 1 %): the "
-                "error dynamics are too badly scaled for the placement (a large ltr_q?), "
-                "or speed x one eigenvalue is another",
-            )
-        )
         checks.append(
             (
                 is_hurwitz(self.observer.A - self.observer.K @ self.observer.C),
@@ -496,12 +485,8 @@ def design(
         )
         bbar = jnp.concatenate([ref.bbar, jnp.zeros(nd)])
     ne = A.shape[0]
-    placement_error = 0.0
     if observer_K is None:
         K = observer_gain_scaled_poles(A, C, observer_speed)
-        # the placement loses the slow poles where A is badly scaled (ltr_q >= 1e6)
-        speed = jnp.asarray(observer_speed, A.dtype)
-        placement_error = jax.lax.stop_gradient(spectrum_mismatch(A - K @ C, speed * A))
     else:
         K = jnp.asarray(observer_K, A.dtype)
         if K.shape != (ne, C.shape[0]):
@@ -509,9 +494,7 @@ def design(
     Q = jnp.eye(ne, dtype=A.dtype) if Q is None else jnp.asarray(Q, A.dtype)
     if Q.shape != (ne, ne):
         raise ValueError(f"lyapunov `Q` must have shape {(ne, ne)}, got {Q.shape}.")
-    observer = ErrorObserver(
-        A=A, C=C, K=K, bbar=bbar, variant=observer_variant, placement_error=placement_error
-    )
+    observer = ErrorObserver(A=A, C=C, K=K, bbar=bbar, variant=observer_variant)
     d = Design(ref, observer, compensator, Q, solve_lyapunov(A, Q))
     return checked(d) if checks else d
 

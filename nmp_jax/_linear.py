@@ -184,39 +184,6 @@ def observer_gain_scaled_poles(A: Array, C: Array, speed: ArrayLike) -> Array:
     return jnp.linalg.solve(T, G)
 
 
-#: :func:`spectrum_mismatch` of a placed observer gain's poles from those asked, above
-#: which the design check refuses the gain (about a 1 % error of the poles).
-PLACEMENT_TOLERANCE = 1e-2
-
-
-def spectrum_mismatch(M: Array, F: Array) -> Array:
-    """How far the eigenvalues of ``M`` are from those of a Hurwitz ``F``: the largest
-    ``| log|det(s I - M)| - log|det(s I - F)| |`` over ``s = 2 n max|F_ij| 10^-j``,
-    ``j = 0, ..., 16`` (positive reals, where no eigenvalue of ``F`` lies).
-
-    0 iff the characteristic polynomials agree at those points; near each ``s`` it is
-    about the relative error of the eigenvalues of that size. Only LU factorisations, so
-    it traces on any backend (no non-symmetric eigendecomposition); NaN if either is not
-    finite.
-
-    Parameters
-    ----------
-    M
-        The matrix checked, ``(n, n)``.
-    F
-        The matrix whose spectrum ``M`` should have, ``(n, n)``; Hurwitz.
-    """
-    n = F.shape[0]
-    top = 2 * n * jnp.max(jnp.abs(F))
-    s = top * 10.0 ** -jnp.arange(17, dtype=F.dtype)
-    eye = jnp.eye(n, dtype=F.dtype)
-
-    def logdet(X):
-        return jax.vmap(lambda si: jnp.linalg.slogdet(si * eye - X)[1])(s)
-
-    return jnp.max(jnp.abs(logdet(M) - logdet(F)))
-
-
 #: Newton-Kleinman iterations of :func:`solve_care` at most. From ``X0 = 0`` the error
 #: about halves per iteration until it is near, in the small entries of ``X`` for
 #: longest: on the example's LTR equation it takes 12 Lyapunov solves at

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Literal
 
 import equinox as eqx
-import jax.numpy as jnp
 from jaxtyping import Array
 
 ObserverVariant = Literal["printed", "known_input"]
@@ -33,10 +32,6 @@ class ErrorObserver(eqx.Module):
         The direction ``u_NN`` enters the error dynamics.
     variant
         ``"known_input"`` or ``"printed"`` (21).
-    placement_error
-        For a gain placed by :func:`~nmp_jax.design` from ``speed``: the
-        :func:`~nmp_jax.spectrum_mismatch` of ``A - K C`` from ``speed A`` (a design
-        check); 0 for a gain given explicitly.
     """
 
     A: Array
@@ -44,7 +39,6 @@ class ErrorObserver(eqx.Module):
     K: Array
     bbar: Array
     variant: ObserverVariant = eqx.field(static=True)
-    placement_error: Array = eqx.field(default=0.0, converter=jnp.asarray)
 
     def __check_init__(self):
         if self.variant not in OBSERVER_VARIANTS:

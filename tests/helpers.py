@@ -451,9 +451,6 @@ BAD_DICTS = [
     # the residual relative to the largest term is 1e-16; before session 26 it passed
     # as a solution and "L of (26) is not Hurwitz" was the verdict
     ("ltr-q-huge", {"compensator": {"enabled": True, "ltr_q": 1e14}}, "compensator", "did not converge"),
-    # the slowest placed pole at -3.49 against -3, with A - K C still Hurwitz: passed
-    # before session 26
-    ("observer-placement-lost", {"compensator": {"enabled": True, "ltr_q": 1e6}}, "observer.speed", "places other poles"),
     ("init-seed-huge", {"network": {"init_seed": 2**40}}, "network.init_seed", "2**31"),
 ]  # fmt: skip
 

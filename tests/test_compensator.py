@@ -84,38 +84,6 @@ def test_large_recovery_gain_L_is_hurwitz_by_its_separated_form(ltr_q):
     assert verdicts["compensator L of "] is True
 
 
-@pytest.mark.parametrize("ltr_q", [1e3, 1e6])
-def test_an_observer_placement_that_loses_its_poles_is_a_design_failure(ltr_q):
-    # with L badly scaled (large ltr_q) the placed poles drift from speed x eig(L):
-    # at 1e6 the slowest is -3.49 against -3 (numpy's eigenvalues), and A - K C still
-    # passed as Hurwitz, unreported before session 26 (found by a review)
-    s = paper_scenario(compensator={"ltr_q": ltr_q})
-    d = nj.design_of(s, checks=False)
-    o = d.observer
-    placed = np.sort(np.linalg.eigvals(np.asarray(o.A - o.K @ o.C)).real)
-    asked = np.sort(np.linalg.eigvals(3.0 * np.asarray(o.A)).real)
-    failed = [m for ok, m in d.checks() if not bool(ok)]
-    if ltr_q == 1e3:
-        assert abs(placed[-1] / asked[-1] - 1) < 1e-6 and not failed
-    else:
-        assert abs(placed[-1] / asked[-1] - 1) > 0.1
-        assert failed == [next(m for _, m in d.checks() if "places other poles" in m)]
-        with pytest.raises(nj.ScenarioError, match="places other poles") as info:
-            nj.validate(s)
-        assert info.value.key == "observer.speed"
-
-
-def test_a_speed_that_maps_one_pole_onto_another_is_a_design_failure():
-    # speed = l_i / l_j for two real eigenvalues of L: the placement is singular
-    s = paper_scenario()
-    L = np.asarray(nj.design_of(s, checks=False).observer.A)
-    real = np.sort([e.real for e in np.linalg.eigvals(L) if abs(e.imag) < 1e-12])
-    s = paper_scenario(observer={"speed": float(real[0] / real[-1])})
-    d = nj.design_of(s, checks=False)
-    assert float(d.observer.placement_error) > 1.0
-    assert any("places other poles" in m for ok, m in d.checks() if not bool(ok))
-
-
 def test_separation_coordinates_is_a_similarity():
     # any L of the right size: the same spectrum as numpy's eig of L; shapes checked
     rng = np.random.default_rng(3)

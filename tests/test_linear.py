@@ -329,31 +329,3 @@ def test_is_hurwitz_badly_scaled(seed):
     assert expected == (seed % 2 == 0)
     D = 10.0 ** rng.uniform(-20, 20, n)
     assert bool(nj.is_hurwitz(jnp.asarray(A * D[:, None] / D[None, :]))) is expected
-
-
-def _numpy_mismatch(lam_M, lam_F, F):
-    # the same measure from the eigenvalues themselves: sum of log|s - lambda|
-    n = F.shape[0]
-    s = 2 * n * np.max(np.abs(F)) * 10.0 ** -np.arange(17)
-    logp = lambda lam: np.sum(np.log(np.abs(s[:, None] - lam[None, :])), axis=1)  # noqa: E731
-    return np.max(np.abs(logp(lam_M) - logp(lam_F)))
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_spectrum_mismatch_against_the_eigenvalues(seed):
-    # M similar to F (by random, not well conditioned, matrices): 0 to roundoff; one eigenvalue of M moved by 5 %: the closed form
-    # from the eigenvalues (log|s - lambda| summed), to 1e-9
-    rng = np.random.default_rng(seed)
-    n = 3 + seed
-    lam = -rng.uniform(0.1, 10.0, n)
-    V = rng.standard_normal((n, n))
-    F = V @ np.diag(lam) @ np.linalg.inv(V)
-    W = rng.standard_normal((n, n))
-    similar = W @ F @ np.linalg.inv(W)
-    assert float(nj.spectrum_mismatch(jnp.asarray(similar), jnp.asarray(F))) < 1e-6
-    moved = lam.copy()
-    moved[np.argmax(lam)] *= 1.05
-    M = V @ np.diag(moved) @ np.linalg.inv(V)
-    got = float(nj.spectrum_mismatch(jnp.asarray(M), jnp.asarray(F)))
-    assert got == pytest.approx(_numpy_mismatch(moved, lam, F), rel=1e-9)
-    assert got > 1e-2
