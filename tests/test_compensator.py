@@ -77,11 +77,8 @@ def test_large_recovery_gain_L_is_hurwitz_by_its_separated_form(ltr_q):
     assert np.max(np.abs(T[3:, :3])) <= 1e-15 * np.abs(Lf).max()
     assert bool(nj.is_hurwitz(jnp.asarray(T)))
     s = paper_scenario(compensator={"ltr_q": ltr_q})
-    verdicts = {
-        m.split(":")[0] + m.split(":")[1][:6]: bool(ok)
-        for ok, m in nj.design_of(s, checks=False).checks()
-    }
-    assert verdicts["compensator L of "] is True
+    checks = nj.design_of(s, checks=False).checks()
+    assert [bool(ok) for ok, m in checks if "L of (26)" in m] == [True]
 
 
 def test_separation_coordinates_is_a_similarity():
