@@ -734,13 +734,10 @@ F32_IMPLICIT = """
 import sys, numpy as np, jax, equinox as eqx
 import nmp_jax as nj
 assert not jax.config.jax_enable_x64
-out = {}
-for solver in ("kvaerno3", "kvaerno5"):
-    sc = eqx.tree_at(lambda s: s.simulation, nj.Scenario(), nj.SimulationConfig(t1=3.0, solver=solver))
-    r = nj.run(sc)
-    assert r.y.dtype == np.float32, r.y.dtype
-    out[solver] = [int(r.status), float(nj.tracking_rms(r))]
-np.save(sys.argv[1], np.asarray([out["kvaerno3"], out["kvaerno5"]]))
+cfg = nj.SimulationConfig(t1=3.0, solver=sys.argv[2])
+r = nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
+assert r.y.dtype == np.float32, r.y.dtype
+np.save(sys.argv[1], np.asarray([int(r.status), float(nj.tracking_rms(r))]))
 # a step count past int32, which diffrax counts in here: named (an OverflowError in jit)
 cfg = nj.SimulationConfig(t1=0.1, solver="dopri5", adaptive=True, max_steps=2**31)
 try:
@@ -752,19 +749,26 @@ except nj.ScenarioError as e:
 """
 
 
-def test_float32_runs_implicit_solvers_and_names_a_step_count_past_int32(tmp_path):
+# kvaerno3 is slow: a fresh process and two more compiles, for the same Newton solve
+@pytest.mark.parametrize("solver", ["kvaerno5", pytest.param("kvaerno3", marks=pytest.mark.slow)])
+def test_float32_runs_implicit_solvers_and_names_a_step_count_past_int32(tmp_path, solver):
     # found by a review in session 23: VeryChord judged its Newton iteration diverged at
-    # float32 roundoff, and both runs were solver_failure within 0.01 s. Against float64
+    # float32 roundoff, and both runs (kvaerno3, kvaerno5) were solver_failure within
+    # 0.01 s. Against float64
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
     out = tmp_path / "f32.npy"
-    subprocess.run([sys.executable, "-c", F32_IMPLICIT, str(out)], check=True, env=env, timeout=600)
-    got = np.load(out)
-    for (status, rms), solver in zip(got, ("kvaerno3", "kvaerno5"), strict=True):
-        cfg = nj.SimulationConfig(t1=3.0, solver=solver)
-        r64 = nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
-        assert status == nj.Status.FINISHED == int(r64.status), solver
-        rms64 = float(nj.tracking_rms(r64))
-        assert 1e-9 < abs(rms - rms64) / rms64 < 1e-3, (solver, rms, rms64)  # float32 ran
+    subprocess.run(
+        [sys.executable, "-c", F32_IMPLICIT, str(out), solver], check=True, env=env, timeout=600
+    )
+    status, rms = np.load(out)
+    cfg = nj.SimulationConfig(t1=3.0, solver=solver)
+    r64 = nj.run(eqx.tree_at(lambda s: s.simulation, nj.Scenario(), cfg))
+    assert status == nj.Status.FINISHED == int(r64.status)
+    rms64 = float(nj.tracking_rms(r64))
+    assert 1e-9 < abs(rms - rms64) / rms64 < 1e-3, (rms, rms64)  # float32 ran
+
+
+def test_a_step_count_past_int32_runs_in_float64():
     # in float64 such a count runs (a first version of session 23 refused it), as the
     # default does
     runs = [

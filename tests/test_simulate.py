@@ -537,7 +537,15 @@ def test_lowered_rates_match_vector_field(case):
 
 
 @pytest.mark.parametrize(
-    "sim", [dict(), dict(substeps=2), dict(solver="bosh3")], ids=["rk4", "rk4-substeps2", "bosh3"]
+    "sim",
+    [
+        dict(),
+        # slow (two compiles each): substeps on both steppers are also checked by
+        # test_every_path_takes_the_left_limits_at_a_step_end and the next test
+        pytest.param(dict(substeps=2), marks=pytest.mark.slow),
+        pytest.param(dict(solver="bosh3"), marks=pytest.mark.slow),
+    ],
+    ids=["rk4", "rk4-substeps2", "bosh3"],
 )
 def test_lowered_path_matches_flat_path(sim):
     """The default ("unrolled", lowered) stepper and the diffrax stepper (the solver's
@@ -662,7 +670,13 @@ def _max_diff(a, b) -> float:
 _ACCURATE = dict(solver="dopri5", adaptive=True, rtol=1e-12, atol=1e-14)
 
 
-@pytest.mark.parametrize("kind", SWITCHES)
+# the square command in the default run; the other kinds take the same left limits
+# (nmp_jax._command.after), and test_every_path_takes_the_left_limits_at_a_step_end
+# checks all three against the accurate reference (slow: two compiles each)
+@pytest.mark.parametrize(
+    "kind",
+    ["command", *(pytest.param(k, marks=pytest.mark.slow) for k in SWITCHES if k != "command")],
+)
 def test_fixed_steps_keep_their_order_across_a_switch_on_a_step_end(kind):
     # A step integrates the inputs on its open interval: a stage at its end takes their
     # left limits (nmp_jax._command), so RK4 stays fourth order across a switch there.
@@ -678,7 +692,12 @@ def test_fixed_steps_keep_their_order_across_a_switch_on_a_step_end(kind):
 
 @pytest.mark.parametrize(
     "solver,kind,order",
-    [("kvaerno5", "command", 5), ("kvaerno5", "fault", 5), ("kvaerno4", "fault", 4)],
+    [
+        # the fault, where the Newton solve failed; the other two are slow (two compiles each)
+        ("kvaerno5", "fault", 5),
+        pytest.param("kvaerno5", "command", 5, marks=pytest.mark.slow),
+        pytest.param("kvaerno4", "fault", 4, marks=pytest.mark.slow),
+    ],
 )
 def test_a_stage_past_the_step_end_takes_the_left_limits_at_the_end(solver, kind, order):
     # Kvaerno4's and Kvaerno5's last stages lie past the step's end (c = 1.146, 1.230).
@@ -721,7 +740,8 @@ def test_every_path_takes_the_left_limits_at_a_step_end():
     assert _max_diff(runs[1], runs[0]) < 1e-12
 
 
-@pytest.mark.parametrize("stepper", ["unrolled", "diffrax"])
+# the diffrax stepper's substep loop is slow (two compiles)
+@pytest.mark.parametrize("stepper", ["unrolled", pytest.param("diffrax", marks=pytest.mark.slow)])
 def test_many_substeps_run_in_a_loop_with_the_unrolled_steps_numbers(stepper, monkeypatch):
     # an interval's fixed steps are unrolled into the program up to UNROLLED_SUBSTEPS
     # and looped beyond: 1,000 substeps, which the scenario check accepts, exhausted

@@ -202,9 +202,12 @@ np.savez(f"{out}/process_{pid}.npz", **r.runs)  # every process holds the whole 
 """
 
 
+@pytest.mark.slow
 def test_multi_process_sweep_equals_single_process(tmp_path, reference_sweep):
     # two JAX processes on this machine (jax.distributed, gloo collectives), one device
-    # each: the chunk is sharded across processes and gathered in both
+    # each: the chunk is sharded across processes and gathered in both. Slow (two fresh
+    # processes compile the sweep); sharding across two devices of one process is
+    # test_sharded_equals_unsharded
     import socket
 
     with socket.socket() as sock:

@@ -223,31 +223,42 @@ def test_auto_blocks_divide_the_steps_at_about_the_least_memory():
     assert auto_blocks(9001) == 95 and 9001 % 95 != 0
 
 
+def _compiled_gradient(t1, checkpoints, checkpointing="blocks"):
+    sc, tun, theta = _fgk(t1)
+    obj = Objective(sc, tun, WEIGHTS, checkpoints=checkpoints, checkpointing=checkpointing)
+    return jax.jit(lambda th: gradient(obj, th)).lower(theta).compile(), theta
+
+
+def _temp_bytes(compiled) -> int:
+    return compiled.memory_analysis().temp_size_in_bytes
+
+
 def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     # 300 samples, all 300 steps in the inner scan: "auto" (15 blocks of 20 steps; a
     # count with a shorter last block is tested in test_simulate) and treeverse with 7
-    # checkpoints, against plain reverse mode; then XLA's
-    # temporary buffers of the compiled gradients (compiled only): plain reverse mode
-    # stores every step, so its buffers grow linearly, by the same amount for each step
-    # (3 -> 9 -> 27 s: increments in the ratio (2700 - 900) / (900 - 300) = 3; a growth
-    # as sqrt(steps) would give 1.73, none 0/0). At a 9x horizon "auto" blocks store 2
+    # checkpoints, against plain reverse mode; then XLA's temporary buffers of the
+    # compiled gradients (compiled only): at a 9x horizon "auto" blocks store 2
     # sqrt(steps) carries, which grow sqrt(9) = 3x, the rest not at all (measured 1.78x;
-    # a constant would give 1x)
-    def compiled(t1, checkpoints, checkpointing="blocks"):
-        sc, tun, theta = _fgk(t1)
-        obj = Objective(sc, tun, WEIGHTS, checkpoints=checkpoints, checkpointing=checkpointing)
-        return jax.jit(lambda th: gradient(obj, th)).lower(theta).compile(), theta
-
-    plain, theta = compiled(3.0, None)
+    # a constant would give 1x, a linear growth 9x). Plain reverse mode's linear growth
+    # is the slow test below
+    plain, theta = _compiled_gradient(3.0, None)
     loss0, g0 = plain(theta)
-    auto = compiled(3.0, "auto")[0]
-    for c in (auto, compiled(3.0, 7, "treeverse")[0]):
+    auto = _compiled_gradient(3.0, "auto")[0]
+    for c in (auto, _compiled_gradient(3.0, 7, "treeverse")[0]):
         loss, g = c(theta)
         np.testing.assert_allclose(float(loss), float(loss0), rtol=1e-13)
         for k in g:
             np.testing.assert_allclose(g[k], g0[k], rtol=1e-10, atol=1e-15)
-    temp = lambda c: c.memory_analysis().temp_size_in_bytes
-    t3, t9, t27 = temp(plain), temp(compiled(9.0, None)[0]), temp(compiled(27.0, None)[0])
+    assert 1.5 < _temp_bytes(_compiled_gradient(27.0, "auto")[0]) / _temp_bytes(auto) < 3.2
+
+
+@pytest.mark.slow
+def test_plain_reverse_mode_stores_each_step_its_state_and_eta():
+    # slow: three more gradient compiles. Plain reverse mode stores every step, so its
+    # buffers grow linearly, by the same amount for each step (3 -> 9 -> 27 s:
+    # increments in the ratio (2700 - 900) / (900 - 300) = 3; a growth as sqrt(steps)
+    # would give 1.73, none 0/0)
+    t3, t9, t27 = (_temp_bytes(_compiled_gradient(t1, None)[0]) for t1 in (3.0, 9.0, 27.0))
     assert 2.7 < (t27 - t9) / (t9 - t3) < 3.3, (t3, t9, t27)
     # what a step stores: its state, and eta (15) rather than the ring buffer eta is
     # read from (the buffer, 41 x 2 samples, is larger than the rest of the state)
@@ -256,7 +267,6 @@ def test_checkpointed_gradients_equal_plain_reverse_and_memory_grows_as_sqrt():
     buffer = loop.initial_buffer().values.nbytes
     per_step = (t27 - t9) / (2700 - 900)
     assert state < per_step < state + buffer / 2, (per_step, state, buffer)
-    assert 1.5 < temp(compiled(27.0, "auto")[0]) / temp(auto) < 3.2
 
 
 def test_diverging_configuration_gives_finite_loss_and_gradient(all_params):
@@ -288,7 +298,8 @@ def test_a_drawn_design_that_fails_counts_as_diverged_at_once():
     qs = [nj._sweep.perturbed(sc, plan, i, jax.random.PRNGKey(0))[0].Q for i in range(8)]
     definite = np.array([np.linalg.eigvalsh(np.asarray(q)).min() > 0 for q in qs])
     assert 0 < definite.sum() < 8  # both kinds of draw are there
-    losses = np.asarray(eqx.filter_jit(obj._batch_losses)(theta, jnp.arange(8)))
+    batch_losses = eqx.filter_jit(obj._batch_losses)
+    losses = np.asarray(batch_losses(theta, jnp.arange(8)))
     np.testing.assert_array_equal(losses[~definite], WEIGHTS.divergence)
     for i in np.flatnonzero(definite):  # the others: their own runs' losses
         r = nj.run(dataclasses.replace(sc, Q=qs[i]))
@@ -296,7 +307,10 @@ def test_a_drawn_design_that_fails_counts_as_diverged_at_once():
         np.testing.assert_allclose(losses[i], nj._tune.weighted_loss(terms, WEIGHTS), rtol=1e-10)
     loss, g = gradient(obj, theta)
     np.testing.assert_allclose(float(loss), losses.mean(), rtol=1e-12)
-    fd = richardson_fd(lambda th: value(obj, th), theta, "network.F", 0, h=1e-3)
+    # differences of the batch's losses: their program is compiled already (`value`'s
+    # would be one more compile)
+    mean_loss = lambda th: batch_losses(th, jnp.arange(8)).mean()
+    fd = richardson_fd(mean_loss, theta, "network.F", 0, h=1e-3)
     assert abs(float(g["network.F"]) - fd) <= 1e-5 * abs(fd)  # the issue's bound
 
 
