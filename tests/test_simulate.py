@@ -540,8 +540,8 @@ def test_lowered_rates_match_vector_field(case):
     "sim",
     [
         dict(),
-        # slow (two compiles each): substeps on both steppers are also checked by
-        # test_every_path_takes_the_left_limits_at_a_step_end and the next test
+        # slow (two compiles each): test_every_path_takes_the_left_limits_at_a_step_end
+        # compares the two steppers with two substeps and with another tableau (dopri5)
         pytest.param(dict(substeps=2), marks=pytest.mark.slow),
         pytest.param(dict(solver="bosh3"), marks=pytest.mark.slow),
     ],
@@ -672,7 +672,7 @@ _ACCURATE = dict(solver="dopri5", adaptive=True, rtol=1e-12, atol=1e-14)
 
 # the square command in the default run; the other kinds take the same left limits
 # (nmp_jax._command.after), and test_every_path_takes_the_left_limits_at_a_step_end
-# checks all three against the accurate reference (slow: two compiles each)
+# checks all three against the accurate reference (slow: three compiles each)
 @pytest.mark.parametrize(
     "kind",
     ["command", *(pytest.param(k, marks=pytest.mark.slow) for k in SWITCHES if k != "command")],
@@ -693,7 +693,7 @@ def test_fixed_steps_keep_their_order_across_a_switch_on_a_step_end(kind):
 @pytest.mark.parametrize(
     "solver,kind,order",
     [
-        # the fault, where the Newton solve failed; the other two are slow (two compiles each)
+        # the fault, where the Newton solve failed; the other two are slow (three compiles each)
         ("kvaerno5", "fault", 5),
         pytest.param("kvaerno5", "command", 5, marks=pytest.mark.slow),
         pytest.param("kvaerno4", "fault", 4, marks=pytest.mark.slow),
