@@ -740,8 +740,7 @@ def test_every_path_takes_the_left_limits_at_a_step_end():
     assert _max_diff(runs[1], runs[0]) < 1e-12
 
 
-# the diffrax stepper's substep loop is slow (two compiles)
-@pytest.mark.parametrize("stepper", ["unrolled", pytest.param("diffrax", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("stepper", ["unrolled", "diffrax"])
 def test_many_substeps_run_in_a_loop_with_the_unrolled_steps_numbers(stepper, monkeypatch):
     # an interval's fixed steps are unrolled into the program up to UNROLLED_SUBSTEPS
     # and looped beyond: 1,000 substeps, which the scenario check accepts, exhausted
