@@ -36,6 +36,7 @@ def _compile_faster() -> None:
 _compile_faster()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 # float64 throughout the tests (the library itself never flips global config)
 jax.config.update("jax_enable_x64", True)
@@ -61,3 +62,13 @@ def pytest_report_header(config):
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable within a file
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    """Close the figures a test's plots left open: pyplot keeps every figure it made
+    until closed, and a worker runs hundreds of tests (matplotlib warned at 20)."""
+    yield
+    plt = sys.modules.get("matplotlib.pyplot")  # only if a test imported it
+    if plt is not None:
+        plt.close("all")
