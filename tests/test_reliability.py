@@ -754,7 +754,7 @@ except nj.ScenarioError as e:
 def test_float32_runs_implicit_solvers_and_names_a_step_count_past_int32(tmp_path, solver):
     # found by a review in session 23: VeryChord judged its Newton iteration diverged at
     # float32 roundoff, and both runs (kvaerno3, kvaerno5) were solver_failure within
-    # 0.01 s. Against float64
+    # 0.01 s. Now it finishes, and its RMS error is float64's to float32's precision
     env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
     out = tmp_path / "f32.npy"
     subprocess.run(
